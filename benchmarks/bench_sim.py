@@ -71,13 +71,28 @@ def bench_native(ws: Workspace, batch: int = 256, nstep: int = 200) -> dict:
             "env_steps_per_s_equiv": round(batch * nstep / dt / ws.n_substeps)}
 
 
-def apply_overrides(ws: Workspace, spec: str) -> Workspace:
-    """Edit the compiled model for a variant: "max_contact_points=24,iterations=2" (numerics or opt fields)."""
+def make_variant(spec: str) -> Workspace:
+    """A workspace for a variant: "max_contact_points=24,iterations=2,matmul_precision=highest" (SimConfig fields,
+    the model's custom numerics or its opt fields)."""
+    import dataclasses
+
     from mujoco import mjx
 
-    m = ws.mj_model
+    from findjax.sim.workspace import SimConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(SimConfig)}
+    sim_kw, model_kv = {}, []
     for kv in filter(None, spec.split(",")):
         k, v = kv.split("=")
+        if k not in defaults:
+            model_kv.append((k, v))
+        elif v == "None" or defaults[k] is None:
+            sim_kw[k] = None if v == "None" else v
+        else:
+            sim_kw[k] = type(defaults[k])(v)
+    ws = Workspace(SimConfig(**sim_kw))
+    m = ws.mj_model
+    for k, v in model_kv:
         nid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, k)
         if nid >= 0:
             m.numeric_data[m.numeric_adr[nid]] = float(v)
@@ -107,7 +122,7 @@ def main(argv=None):
         print(json.dumps(r), flush=True)
     for var in filter(None, a.variants.split(";")):
         label, spec = var.split(":")
-        wv = apply_overrides(Workspace(), spec)
+        wv = make_variant(spec)
         for n in [int(s) for s in a.variant_sizes.split(",")]:
             res[f"variant_{label}_N{n}"] = r = dict(bench_mjx(wv, n, a.steps), overrides=spec)
             print(json.dumps(r), flush=True)

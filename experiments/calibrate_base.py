@@ -22,32 +22,48 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 
 
+def scaled(imp: Imperfection, s: float) -> Imperfection:
+    """Every imperfection multiplied by ``s`` (early-release probabilities capped at 1)."""
+    return imp._replace(bias_m=tuple(b * s for b in imp.bias_m), jitter_m=tuple(j * s for j in imp.jitter_m),
+                        early_release=tuple(min(1.0, e * s) for e in imp.early_release), noise_m=imp.noise_m * s)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=16, help="episodes per task")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--which", default="expert,base")
+    p.add_argument("--scales", default="1", help="base policy only: multiply every imperfection (offsets, jitter, "
+                   "early-release probability, noise) by each of these, e.g. 0.5,1,1.5 (a calibration sweep)")
+    p.add_argument("--expert-episodes", type=int, default=None, help="episodes per task for the expert "
+                   "(default: --episodes)")
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "base_policy.json"))
     a = p.parse_args(argv)
     ws = Workspace()
-    res = {"device": str(jax.devices()[0]), "episodes_per_task": a.episodes, "tasks": list(NAMES)}
+    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "tasks": list(NAMES)}
+    runs = []
     for which in a.which.split(","):
-        imp = Imperfection.perfect() if which == "expert" else Imperfection()
+        if which == "expert":
+            runs.append(("expert", Imperfection.perfect(), a.expert_episodes or a.episodes))
+        else:
+            for sc in (float(x) for x in a.scales.split(",")):
+                runs.append(("base" if sc == 1.0 else f"base_x{sc:g}", scaled(Imperfection(), sc), a.episodes))
+    for which, imp, episodes in runs:
         reset, act = make_base_policy(imp)
-        ev = jax.jit(make_evaluator(ws, reset, act, a.episodes))
+        ev = jax.jit(make_evaluator(ws, reset, act, episodes))
         t0 = time.perf_counter()
         out = ev(jax.random.PRNGKey(a.seed))
         jax.block_until_ready(out)
         dt = time.perf_counter() - t0
         rate, mean = success_rates(out)
-        res[which] = {"per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
+        res[which] = {"episodes_per_task": episodes, "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
                       "feasible": np.asarray(out.feasible).sum(1).tolist(),
                       "mean_length": np.asarray(out.length).mean(1).round(1).tolist(),
                       "wall_s (compile + run)": round(dt, 1), "imperfection": imp._asdict()}
         print(which, json.dumps(res[which]), flush=True)
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(res, f, indent=1)
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:  # after every run, so a run cut short keeps what finished
+            json.dump(res, f, indent=1)
 
 
 if __name__ == "__main__":

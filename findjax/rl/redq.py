@@ -164,6 +164,9 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
     # ---- critic ------------------------------------------------------------------------------------------------
     def critic_target(state, batch, key, hp):
         k_aug, k_pi, k_sub = jax.random.split(key, 3)
+        return _critic_target(state, batch, k_aug, k_pi, k_sub, hp)
+
+    def _critic_target(state, batch, k_aug, k_pi, k_sub, hp):
         p, t = state.params, state.target
         x_next = jax.lax.stop_gradient(features(p.encoder, p.lang, batch.next_obs, batch.next_proprio, batch.task,
                                                 k_aug))
@@ -183,8 +186,13 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
         return jnp.mean(jnp.square(q - y)), q
 
     def critic_step(state, batch, key, hp):
-        k_target, k_aug = jax.random.split(key)
-        y = critic_target(state, batch, k_target, hp)
+        return _critic_step(state, batch, jax.random.split(key, 4), hp)
+
+    def _critic_step(state, batch, keys, hp):
+        # keys [4]: target augmentation, next-action sample, target-head subset, online augmentation (one split
+        # per step: on a GPU the update is launch-bound, and every split is a kernel)
+        y = _critic_target(state, batch, keys[0], keys[1], keys[2], hp)
+        k_aug = keys[3]
         p = state.params
         group = CriticGroup(p.critic, p.encoder, p.lang)
         (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(group, y, batch, k_aug)
@@ -203,6 +211,9 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
     # ---- actor and temperature ---------------------------------------------------------------------------------
     def actor_loss(params, log_temp, batch, key, hp):
         k_aug, k_pi = jax.random.split(key)
+        return _actor_loss(params, log_temp, batch, k_aug, k_pi, hp)
+
+    def _actor_loss(params, log_temp, batch, k_aug, k_pi, hp):
         # features through stop_gradient: encoder and language projection learn from the critic loss only
         x = jax.lax.stop_gradient(features(params.encoder, params.lang, batch.obs, batch.proprio, batch.task, k_aug))
         u, logp = sample_residual(params.actor, x, batch.base_action, k_pi)
@@ -213,10 +224,13 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
         return loss, {"log_prob": logp, "q_pi": q, "residual_abs": jnp.mean(jnp.abs(a - batch.base_action))}
 
     def actor_step(state, batch, key, hp):
+        return _actor_step(state, batch, jax.random.split(key), hp)
+
+    def _actor_step(state, batch, keys, hp):
         p = state.params
 
         def loss_of_actor(actor_p):
-            return actor_loss(p._replace(actor=actor_p), state.log_temp, batch, key, hp)
+            return _actor_loss(p._replace(actor=actor_p), state.log_temp, batch, keys[0], keys[1], hp)
 
         (loss, aux), grads = jax.value_and_grad(loss_of_actor, has_aux=True)(p.actor)
         updates, aopt = opt.update(grads, state.actor_opt, p.actor, lr=hp.actor_lr,
@@ -246,26 +260,25 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
                 raise ValueError(f"update: pre-sampled batches need field 'reward' of shape [utd={cfg.utd}, B], "
                                  f"got {batches.reward.shape}")
             batches = jax.tree.map(lambda x: x.reshape((G, K) + x.shape[1:]), batches)
-        keys = jax.random.split(key, G * (K + 1))
-        keys = keys.reshape((G, K + 1) + keys.shape[1:])
+        # every key of the call in one split: [G, K + 1, 5] = per step (batch, then the step's 4 keys)
+        keys = jax.random.split(key, G * (K + 1) * 5)
+        keys = keys.reshape((G, K + 1, 5) + keys.shape[1:])
 
         def critic_body(st, xs):
             k, b = xs
             if sampled:
-                k_batch, k = jax.random.split(k)
-                b = batches(k_batch)
-            return critic_step(st, b, k, hp)
+                b = batches(k[0])
+            return _critic_step(st, b, k[1:], hp)
 
         def group_body(st, xs):
             k, b = xs
             st, cm = jax.lax.scan(critic_body, st, (k[:K], b))
             k_actor = k[K]
             if sampled:
-                k_batch, k_actor = jax.random.split(k_actor)
-                b_actor = batches(k_batch)
+                b_actor = batches(k_actor[0])
             else:
                 b_actor = jax.tree.map(lambda x: x[-1], b)  # the group's last minibatch (as RLPD)
-            st, am = actor_step(st, b_actor, k_actor, hp)
+            st, am = _actor_step(st, b_actor, k_actor[1:3], hp)
             return st, (cm, am)
 
         xs = (keys, None if sampled else batches)

@@ -58,6 +58,10 @@ class SimConfig:
     nullspace_gain: float = 0.05  # pull towards the home posture inside the Jacobian's null space
     servo_lead: float = 3.0  # joint targets lead the measured joints by this times the IK step (servo lag)
     unstable_qvel: float = 100.0  # |qvel| above this (rad/s or m/s) counts as exploding physics
+    # precision of the float32 matrix products inside the physics and IK (jax.default_matmul_precision): None keeps
+    # JAX's default, which on NVIDIA Ampere/Hopper GPUs is TF32 (10-bit mantissa) and "highest" forces true float32.
+    # XLA:CPU computes float32 either way. BENCHMARKS.md has the GPU throughput and instability of both.
+    matmul_precision: str | None = None
     # workspace box for end-effector targets (world frame, metres)
     ee_low: tuple = (0.2, -0.45, 0.0)
     ee_high: tuple = (0.85, 0.45, 0.55)
@@ -155,7 +159,8 @@ class Workspace:
     def make_data(self, qpos: jax.Array) -> mjx.Data:
         d = mjx.make_data(self.model)
         d = d.replace(qpos=qpos.astype(d.qpos.dtype), ctrl=jnp.asarray(self.home_ctrl, d.ctrl.dtype))
-        return mjx.forward(self.model, d)
+        with jax.default_matmul_precision(self.config.matmul_precision):
+            return mjx.forward(self.model, d)
 
     def init(self, object_qpos: jax.Array | None = None) -> WorkspaceState:
         """A workspace with the arm at home and the objects at ``object_qpos`` (qpos[9:], default: the keyframe)."""
@@ -211,11 +216,12 @@ class Workspace:
         """One control step (``n_substeps`` physics steps) of one workspace."""
         action, n_bad = self.sanitize(state, action.astype(state.last_action.dtype))
         d0 = state.data
-        q_target = self.ik_targets(d0, action)
-        finger = FINGER_OPEN * (1.0 - action[7:8])
-        ctrl = jnp.concatenate([q_target, finger]).astype(d0.ctrl.dtype)
-        d = d0.replace(ctrl=ctrl)
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+        with jax.default_matmul_precision(self.config.matmul_precision):
+            q_target = self.ik_targets(d0, action)
+            finger = FINGER_OPEN * (1.0 - action[7:8])
+            ctrl = jnp.concatenate([q_target, finger]).astype(d0.ctrl.dtype)
+            d = d0.replace(ctrl=ctrl)
+            d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
         ok = (
             jnp.all(jnp.isfinite(d.qpos))
             & jnp.all(jnp.isfinite(d.qvel))

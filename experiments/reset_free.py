@@ -1,0 +1,128 @@
+"""Reset-free runs of FIND's persistent loop: scene recoveries (interventions) and in-loop success, and the loop's speed.
+
+    python experiments/reset_free.py --workspaces 1024 --episodes 50 --policy expert,base --out reset_free.json
+
+For each policy (``expert``: the scripted expert without imperfection; ``base``: the default imperfect base policy)
+the loop runs ``--workspaces`` persistent workspaces with the performance-aware curriculum (shared history, K = 20,
+initialised empty) in jitted chunks of ``--chunk`` control steps until every workspace has finished ``--episodes``
+episodes; each workspace's first ``--episodes`` episodes are kept (so every workspace counts the same). Reported:
+Table-1 autonomy statistics (intervention ratio beside the paper's 6.58 %), interventions by category, the
+oracle's per-task success inside the loop with episode counts, and throughput (env-steps/s and episodes/s over the
+chunks after the first, which compiles).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import findjax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from findjax.agent.loop import LoopParams, make_loop
+from findjax.agent.stats import PAPER_TABLE1, autonomy_stats, format_table
+from findjax.policy.base import Imperfection, make_base_policy
+from findjax.sim.workspace import Workspace
+from findjax.tasks import NAMES
+
+
+def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, seed: int, max_chunks: int) -> dict:
+    imp = Imperfection.perfect() if which == "expert" else Imperfection()
+    reset, act = make_base_policy(imp)
+    init, step = make_loop(ws, W, reset, act)
+    params = LoopParams()
+
+    @jax.jit
+    def start(key):
+        return init(key, params)
+
+    @jax.jit
+    def run_chunk(st, key):
+        def body(s, k):
+            s, ev, _ = step(s, k, params)
+            return s, (ev.ended, ev.task, ev.success, ev.intervention, ev.category, ev.ep_len)
+        return jax.lax.scan(body, st, jax.random.split(key, chunk))
+
+    key = jax.random.PRNGKey(seed)
+    st = start(jax.random.fold_in(key, 0))
+    recs = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "category", "length")}
+    times, t_total, n = [], 0.0, 0
+    while True:
+        t0 = time.perf_counter()
+        st, (ended, task, succ, interv, cat, length) = run_chunk(st, jax.random.fold_in(key, n + 1))
+        ended = np.asarray(ended)  # [chunk, W]: blocks until the chunk is done
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        t_total += dt
+        ti, wi = np.nonzero(ended)
+        recs["workspace"].append(wi)
+        recs["step"].append(ti + n * chunk)
+        for name, arr in (("task", task), ("success", succ), ("intervention", interv), ("category", cat),
+                          ("length", length)):
+            recs[name].append(np.asarray(arr)[ti, wi])
+        n += 1
+        done_per_ws = np.asarray(st.episodes)
+        print(f"[{which}] chunk {n}: {dt:.1f} s, episodes per workspace min {done_per_ws.min()} "
+              f"mean {done_per_ws.mean():.1f}", flush=True)
+        if done_per_ws.min() >= episodes or n >= max_chunks:
+            break
+    r = {k: np.concatenate(v) for k, v in recs.items()}
+    # each workspace's first `episodes` episodes, in time order
+    order = np.lexsort((r["step"], r["workspace"]))
+    r = {k: v[order] for k, v in r.items()}
+    idx_in_ws = np.arange(len(order)) - np.searchsorted(r["workspace"], r["workspace"], side="left")
+    keep = idx_in_ws < episodes
+    r = {k: v[keep] for k, v in r.items()}
+    idx_in_ws = idx_in_ws[keep]
+    complete = int(np.bincount(r["workspace"], minlength=W).min()) >= episodes
+
+    stats = autonomy_stats(r["intervention"], np.where(r["intervention"], r["category"], -1),
+                           workspace=r["workspace"], episode_index=idx_in_ws, steps=r["length"],
+                           seconds_per_step=ws.config.ctrl_dt)
+    per_task_n = np.bincount(r["task"], minlength=8)
+    per_task_s = np.bincount(r["task"], weights=r["success"].astype(float), minlength=8)
+    rate = np.where(per_task_n > 0, per_task_s / np.maximum(per_task_n, 1), np.nan)
+    later = times[1:] if len(times) > 1 else times
+    steps_timed = W * chunk * len(later)
+    eps_timed = sum(len(w) for w in recs["workspace"][1:]) if len(times) > 1 else len(order)
+    res = {
+        "policy": which, "workspaces": W, "episodes_per_workspace": episodes, "complete": complete,
+        "chunks": n, "chunk_steps": chunk, "first_chunk_s (compile + run)": round(times[0], 1),
+        "wall_s": round(t_total, 1),
+        "env_steps_per_s": round(steps_timed / sum(later)), "episodes_per_s": round(eps_timed / sum(later), 1),
+        "autonomy": stats.as_dict(), "paper_intervention_ratio": PAPER_TABLE1["intervention_ratio"],
+        "in_loop_success": {NAMES[t]: {"episodes": int(per_task_n[t]), "success": None if np.isnan(rate[t])
+                                       else round(float(rate[t]), 4)} for t in range(8)},
+        "in_loop_mean_success": round(float(np.nanmean(rate)), 4),
+        "episode_weighted_success": round(float(r["success"].mean()), 4),
+        "imperfection": imp._asdict(),
+    }
+    print(format_table(stats, title=f"{which}, {W} workspaces x {episodes} episodes"), flush=True)
+    return res
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--workspaces", type=int, default=1024)
+    p.add_argument("--episodes", type=int, default=50, help="episodes per workspace")
+    p.add_argument("--policy", default="expert,base")
+    p.add_argument("--chunk", type=int, default=1000, help="control steps per jitted call")
+    p.add_argument("--max-chunks", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "reset_free.json"))
+    a = p.parse_args(argv)
+    ws = Workspace()
+    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__}
+    for which in a.policy.split(","):
+        res[which] = run_policy(ws, which, a.workspaces, a.episodes, a.chunk, a.seed, a.max_chunks)
+        print(which, json.dumps({k: v for k, v in res[which].items() if k != "imperfection"}), flush=True)
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
