@@ -8,7 +8,8 @@ entry of ``script`` (then falls back to ``Ok()``):
 - ``Slow(delay_s, then=Ok())``: answer ``then`` after a delay (past the client's timeout, in tests);
 - ``Fail(status=500, text=...)``: openpi: a text frame (its error) then close 1011, as openpi's server does;
   OpenAI: an HTTP error status with an OpenAI-style error body;
-- ``Hangup()``: drop the connection without answering (a server dying mid-episode);
+- ``Hangup(refuse_next=0)``: drop the connection without answering (a server dying mid-episode); the openpi fake
+  then refuses the next ``refuse_next`` handshakes (down for a while, then back);
 - ``RawBody(body, status=200)``: a verbatim HTTP body / binary frame, e.g. one that is not JSON / msgpack.
 
 The openpi fake also refuses the next ``refuse_handshakes`` connection attempts with HTTP 503 (a server that is
@@ -49,7 +50,10 @@ class Fail(NamedTuple):
 
 
 class Hangup(NamedTuple):
-    pass
+    """Drop the connection without answering. openpi fake: then refuse the next ``refuse_next`` handshakes with
+    HTTP 503 (a server that dies mid-episode and takes a while to come back); ignored by the OpenAI fake."""
+
+    refuse_next: int = 0
 
 
 class RawBody(NamedTuple):
@@ -184,6 +188,8 @@ class FakeOpenPIServer(_ServerThread):
                     self._stopped.wait(step.delay_s)
                     step = step.then
                 if isinstance(step, Hangup):
+                    with self._lock:
+                        self.refuse_handshakes += int(step.refuse_next)
                     ws.socket.shutdown(socket.SHUT_RDWR)
                     ws.socket.close()
                     return
