@@ -1,5 +1,6 @@
 """Asynchronous collector/learner: FIFO order into the replay, latest-only parameters, the max_ahead pause, clean
 shutdown and exceptions surfacing in the main thread; and one short simulated run through SimEnvSide."""
+import os
 import threading
 import time
 
@@ -176,3 +177,24 @@ def test_config_errors_name_the_field(learner_factory):
         A.AsyncLoop(FakeEnv(), learner_factory(), A.AsyncConfig(max_ahead=-1))
     with pytest.raises(ValueError, match="give episodes"):
         A.AsyncLoop(FakeEnv(), learner_factory()).run()
+
+
+@pytest.mark.skipif(not os.environ.get("FINDJAX_SLOW_TESTS"),
+                    reason="~50 s warm on 2 CPU cores (traces the MJX loop chunk); set FINDJAX_SLOW_TESTS=1")
+def test_sim_env_side_single_robot_run(monkeypatch):
+    import findjax.agent.loop as LP
+    from findjax.rl.config import ee_pose_space
+    from findjax.sim.workspace import SimConfig
+
+    monkeypatch.setattr(LP, "TIME_LIMIT", (12,) * 8)  # short episodes (read when the loop is built)
+    cfg = LearnerConfig(action_space=ee_pose_space(SimConfig().ee_low, SimConfig().ee_high), hidden=(16,),
+                        num_q=2, batch_size=8, utd=1, actor_every=1, lang_dim=4)
+    hp = default_hparams(cfg)
+    env = A.SimEnvSide(cfg, hp, num_workspaces=1, chunk_steps=6)
+    side = A.LearnerSide(cfg, hp, capacity=512, min_replay=8, insert_chunk=16)
+    s = A.AsyncLoop(env, side, A.AsyncConfig(max_ahead=2000)).run(episodes=3)
+    assert s["episodes"] == 3 and s["replay_size"] == s["env_steps"] == s["consumed"] > 0 and s["updates"] >= 1
+    total = np.asarray(env.curriculum.total)[0]
+    assert total.sum() == 3  # every ended episode was judged by the oracle and entered the curriculum
+    done = np.asarray(side.online.data.done[: s["replay_size"]])
+    assert done.sum() == 3  # each episode's last transition (done) reached the replay

@@ -464,20 +464,23 @@ class SimEnvSide:
                 for w in range(self.W):
                     p = self._pending[w]
                     if p is not None:
-                        nb = p.base_action if p.done > 0.5 else a_base[t, w]
-                        emit(p._replace(next_base_action=np.asarray(nb, np.float32)))
+                        emit(p._replace(next_base_action=np.asarray(a_base[t, w], np.float32)))
                         self._pending[w] = None
                     task = int(ev.task[t, w])
                     ended = bool(ev.ended[t, w])
                     if task >= 0:
                         zt, zp = z[t, w], z_post[t, w]
-                        self._pending[w] = R.Transition(
+                        tr = R.Transition(
                             obs=zt.astype(np.float32), proprio=self._proprio_from_z(zt).astype(np.float32),
                             task=np.int32(task), base_action=a_base[t, w].astype(np.float32),
                             action=a_exec[t, w].astype(np.float32),
                             reward=np.float32(ev.reward[t, w] * ended), done=np.float32(ended),
                             next_obs=zp.astype(np.float32), next_proprio=self._proprio_from_z(zp).astype(np.float32),
                             next_base_action=a_base[t, w].astype(np.float32))
+                        if ended:  # complete now: nothing bootstraps across an episode's end
+                            emit(tr)
+                        else:
+                            self._pending[w] = tr
                     self.steps += 1
                     if ended:
                         records.append({
