@@ -67,12 +67,19 @@ def _check_eps(eps) -> jax.Array:
 
 
 def update(
-    state: CurriculumState, task_ids: jax.Array, outcomes: jax.Array, valid: jax.Array | None = None
+    state: CurriculumState, task_ids: jax.Array, outcomes: jax.Array, valid: jax.Array | None = None,
+    axis_name=None,
 ) -> CurriculumState:
     """Insert the judged outcomes of W episodes (``task_ids``, ``outcomes``, ``valid``: each [W]).
 
     Shared scope (S = 1): every valid outcome enters its task's window in workspace-index order.
     Per-workspace scope (S = W): workspace w's outcome enters its own history.
+
+    ``axis_name`` (shared scope only; default None = the single-device update above): the workspaces are split
+    over a mapped axis (``shard_map`` / ``pmap``), each device passing the [W / D] outcomes of its own block of
+    consecutive workspaces. The blocks are all-gathered in axis-index order (= global workspace-index order) and
+    the update above runs on the whole [W] batch on every device, so every device ends with the same history,
+    equal to the single-device update of all W outcomes. With one device the gather is the identity.
     """
     s, t, k = state.outcomes.shape
     task = jnp.asarray(task_ids)
@@ -90,6 +97,13 @@ def update(
     if outcome.dtype != bool:
         valid = valid & ~jnp.isnan(outcome.astype(jnp.float32))  # a NaN outcome is no verdict: it does not enter
         outcome = outcome > 0.5
+    if axis_name is not None:
+        if s != 1:
+            raise ValueError(f"update: axis_name is for a shared history (1 scope), got {s} scopes; per-workspace "
+                             "histories stay on their workspace's device and need no axis_name")
+        # every device's block, in axis-index order: the global workspace order
+        task, outcome, valid = (jax.lax.all_gather(x, axis_name, tiled=True) for x in (task, outcome, valid))
+        w = task.shape[0]
     if s not in (1, w):
         raise ValueError(f"state: {s} history scopes, neither 1 (shared) nor W={w} (per workspace)")
 

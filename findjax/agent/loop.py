@@ -17,6 +17,20 @@ With no feasible task and no other cause found, the category is 1 (objects diffi
 State is one NamedTuple of arrays (``LoopState``); ``make_loop(...)`` closes over the static parts and returns
 pure ``init(key) -> LoopState`` and ``step(state, key, params) -> (state, EpisodeEvents)``; the caller scans it.
 ``LoopParams`` holds the traced values a sweep vmaps (eps, curriculum on/off, judge and feasibility noise).
+
+Several devices (``axis_name``, see ``findjax.train.sharding``): inside ``shard_map`` each device runs the loop on
+its own block of ``num_workspaces`` consecutive workspaces (global index ``axis_index * num_workspaces + w``). Two
+things change, neither when ``axis_name`` is None (today's program, bit for bit):
+
+- the shared curriculum history is updated with the outcomes of *every* device, all-gathered in global
+  workspace-index order (``curriculum.update(..., axis_name)``), so every device samples tasks from the same
+  competence estimate (per-workspace histories stay local: no gather);
+- every random draw is per workspace: workspace g uses ``jax.random.split(step_key, W_global)[g]`` (each device
+  splits the replicated step key into all W keys, cheap, and keeps its block). The base policy, layouts and resets
+  already drew that way; the batch-wide draws (feasibility noise, task sampling, judge noise, the residual's
+  exploration noise through ``action_fn``) become per-workspace draws under ``vmap``. So a workspace's trajectory
+  depends only on the keys and its global index, not on how many devices share the batch; it is not the same
+  random stream as the ``axis_name=None`` program (whose batch-wide draws depend on the batch size).
 """
 from __future__ import annotations
 
@@ -91,15 +105,19 @@ def _unreachable(z):
 
 def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy_act: Callable,
               layout: LayoutConfig = LayoutConfig(), window: int = C.DEFAULT_WINDOW, stale_episodes: int = 5,
-              per_workspace_history: bool = False, action_fn: Callable | None = None):
+              per_workspace_history: bool = False, action_fn: Callable | None = None, axis_name=None):
     """Build the loop's pure functions.
 
     ``policy_reset(key, task, z) -> pstate`` and ``policy_act(pstate, z, key) -> (action, pstate)`` are per
     workspace (the base policy). ``action_fn(base_action [W,8], z [W,Z], task [W], key, *action_args) -> action [W,8]``, if
     given, replaces the executed action batch-wide (the residual learner's gated correction); ``step``'s
     ``action_args`` are passed on to it (e.g. the learner's current parameters, which change every chunk).
+
+    ``axis_name`` (default None): run inside ``shard_map`` over that mesh axis, ``num_workspaces`` being the
+    workspaces of one device (see the module docstring); keys and ``params`` must be the same on every device.
     """
     W = num_workspaces
+    sharded = axis_name is not None
     time_limit = jnp.asarray(TIME_LIMIT, jnp.int32)
     v_init = jax.vmap(lambda k: ws.init(sample_layout(k, layout)))
     v_scene = jax.vmap(ws.scene_state)
@@ -107,19 +125,54 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
     v_preset = jax.vmap(policy_reset)
     v_act = jax.vmap(policy_act)
 
+    def _ws_keys(key):
+        """[W] keys, one per workspace of this device: its block of ``split(key, W_global)`` when sharded."""
+        if not sharded:
+            return jax.random.split(key, W)
+        d = jax.lax.axis_size(axis_name)
+        return jax.lax.dynamic_slice_in_dim(jax.random.split(key, W * d), jax.lax.axis_index(axis_name) * W, W)
+
     def _sample_task(curr, z, key, params):
-        k_f, k_s = jax.random.split(key)
-        feas = F.noisy_feasibility(F.feasibility(z), k_f, params.feas_ff, params.feas_fi)
-        return C.sample(curr, feas, k_s, params.eps, params.use_curriculum)
+        if not sharded:
+            k_f, k_s = jax.random.split(key)
+            feas = F.noisy_feasibility(F.feasibility(z), k_f, params.feas_ff, params.feas_fi)
+            return C.sample(curr, feas, k_s, params.eps, params.use_curriculum)
+
+        def one(feas, k, c):  # one workspace: feas [T], its key, its history (one scope)
+            k_f, k_s = jax.random.split(k)
+            feas = F.noisy_feasibility(feas, k_f, params.feas_ff, params.feas_fi)
+            return C.sample(c, feas[None], k_s, params.eps, params.use_curriculum)[0]
+
+        feas = F.feasibility(z)
+        if per_workspace_history:
+            rows = jax.tree.map(lambda x: x[:, None], curr)  # [W, 1, ...]: workspace w's own single scope
+            return jax.vmap(one)(feas, _ws_keys(key), rows)
+        return jax.vmap(one, in_axes=(0, 0, None))(feas, _ws_keys(key), curr)
+
+    def _judge_noise(success, key, params):
+        if not sharded:
+            return J.noisy_judge(success, key, params.judge_fp, params.judge_fn)
+        return jax.vmap(lambda s, k: J.noisy_judge(s, k, params.judge_fp, params.judge_fn))(success, _ws_keys(key))
+
+    def _action(base_action, z, task, key, action_args):
+        if action_fn is None:
+            return base_action
+        if not sharded:
+            return action_fn(base_action, z, task, key, *action_args)
+
+        def one(a, zz, t, k):
+            return action_fn(a[None], zz[None], t[None], k, *action_args)[0]
+
+        return jax.vmap(one)(base_action, z, task, _ws_keys(key))
 
     def init(key, params: LoopParams = LoopParams(), curriculum: C.CurriculumState | None = None) -> LoopState:
         k_l, k_t, k_p = jax.random.split(key, 3)
-        sim = v_init(jax.random.split(k_l, W))
+        sim = v_init(_ws_keys(k_l))
         z = v_scene(sim)
         curr = C.init(W if per_workspace_history else 1, window) if curriculum is None else curriculum
         task = _sample_task(curr, z, k_t, params)
         # a fresh layout always has a feasible task in practice; guard anyway (task -1 -> time out -> recovery)
-        pol = v_preset(jax.random.split(k_p, W), task, z)
+        pol = v_preset(_ws_keys(k_p), task, z)
         zi = jnp.zeros((W,), jnp.int32)
         return LoopState(sim, pol, task, z, zi, jnp.zeros((W, 3), jnp.int32), curr, zi, zi,
                          jnp.zeros((W, 4), jnp.int32))
@@ -127,8 +180,8 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
     def step(st: LoopState, key, params: LoopParams = LoopParams(), *action_args):
         k_act, k_res, k_judge, k_task, k_lay, k_task2, k_pol = jax.random.split(key, 7)
         z = v_scene(st.sim)
-        base_action, pol = v_act(st.policy, z, jax.random.split(k_act, W))
-        action = base_action if action_fn is None else action_fn(base_action, z, st.task, k_res, *action_args)
+        base_action, pol = v_act(st.policy, z, _ws_keys(k_act))
+        action = _action(base_action, z, st.task, k_res, action_args)
         sim = v_step(st.sim, action)
         z_post = v_scene(sim)
         ep_t = st.ep_t + 1
@@ -136,8 +189,9 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
         ended = done | (ep_t >= time_limit[jnp.clip(st.task, 0, 7)]) | (st.task < 0)
 
         success = J.judge(st.z_pre, z_post, st.task) & ended
-        reward = J.noisy_judge(success, k_judge, params.judge_fp, params.judge_fn)
-        curr = C.update(st.curriculum, st.task, reward, ended & (st.task >= 0))
+        reward = _judge_noise(success, k_judge, params)
+        curr = C.update(st.curriculum, st.task, reward, ended & (st.task >= 0),
+                        axis_name=None if per_workspace_history else axis_name)
 
         # next task on the scene the episode left, and the recovery checks
         next_task = _sample_task(curr, z_post, k_task, params)
@@ -156,7 +210,7 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
         # scene recovery: fresh layouts only where needed (computed under a batch-level cond)
         def do_recover(args):
             sim, z_post, next_task = args
-            fresh = jax.vmap(lambda k: sample_layout(k, layout))(jax.random.split(k_lay, W))
+            fresh = jax.vmap(lambda k: sample_layout(k, layout))(_ws_keys(k_lay))
             sim = jax.vmap(ws.relayout)(sim, fresh, recover)
             z_new = v_scene(sim)
             t_new = _sample_task(curr, z_new, k_task2, params)
@@ -165,7 +219,7 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
         sim, z_post, next_task = jax.lax.cond(jnp.any(recover), do_recover, lambda a: a, (sim, z_post, next_task))
         stale = jnp.where(recover[:, None], 0, stale)
 
-        new_pol = v_preset(jax.random.split(k_pol, W), next_task, z_post)
+        new_pol = v_preset(_ws_keys(k_pol), next_task, z_post)
         pol = jax.tree.map(lambda n, o: jnp.where(jnp.reshape(ended, ended.shape + (1,) * (n.ndim - 1)), n, o), new_pol, pol)
         task = jnp.where(ended, next_task, st.task)
         z_pre = jnp.where(ended[:, None], z_post, st.z_pre)

@@ -21,6 +21,17 @@ Critic target (REDQ, with the entropy backup of SAC / RLPD):
 and every head regresses to the same ``y``. Actor loss: ``E[temperature * log pi - mean_i Q_i(x, a_comb)]``.
 Encoder and language projection are trained through the critic loss only: the actor loss takes their output
 under ``stop_gradient``. Targets (critic, encoder, projection) follow by Polyak averaging with ``tau``.
+
+Data-parallel over devices (``make_learner(cfg, axis_name=...)``, run inside ``shard_map`` / ``pmap``): each device
+holds a block of ``cfg.batch_size`` rows of the global minibatch (``D * cfg.batch_size`` rows in all); the critic,
+actor and temperature gradients and the metrics are ``pmean``-ed over the axis before Adam, so every device applies
+the same update to identical parameters and optimizer states. Since every device's loss is a mean over the same
+number of rows, the averaged gradient is the gradient of the loss on the concatenated global batch. The policy's
+noise is drawn for the whole global batch from the (replicated) key and each device takes its rows, and the
+target's head subset comes from the same key everywhere, so an update on a given global batch equals the
+single-device update on that batch up to float reduction order. Not the same: batches drawn by ``batch_fn``
+(each device samples its own replay slice with ``fold_in(key, axis_index)``: a different global batch than one
+device would draw), and the image encoder's random shifts (drawn per device, ``fold_in`` of the axis index).
 """
 from __future__ import annotations
 
@@ -112,7 +123,9 @@ def polyak(target: Params, online: Params, tau) -> Params:
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
+def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learner:
+    """The learner's pure functions. ``axis_name`` (default None: one device): average gradients and metrics over
+    that mapped axis (see the module docstring); ``cfg.batch_size`` is then the rows per device."""
     space = cfg.action_space
     A = space.dim
     enc = encoder_from_config(cfg)
@@ -126,6 +139,28 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
     augment = cfg.encoder == "image"
     N, M = cfg.num_q, cfg.num_min_q
     G, K = cfg.utd // cfg.actor_every, cfg.actor_every
+    sharded = axis_name is not None
+
+    def _mean(tree):  # over devices (identity on one)
+        return jax.lax.pmean(tree, axis_name) if sharded else tree
+
+    def _device_key(key):  # a per-device key where draws should be independent across devices
+        return jax.random.fold_in(key, jax.lax.axis_index(axis_name)) if sharded else key
+
+    def _sample_batch(actor_p, x, a_base, key):
+        """Policy sample for the learner's [B] rows; sharded: this device's rows of the global batch's draw."""
+        mean, log_std = actor_dist(actor_p, x, a_base)
+        if not sharded:
+            return actor_net.sample(mean, log_std, key)
+        n = mean.shape[0]
+        off = jax.lax.axis_index(axis_name) * n
+        n_all = n * jax.lax.axis_size(axis_name)
+
+        def place(v):  # this device's rows at their global offset (the other rows' values are never used)
+            return jax.lax.dynamic_update_slice_in_dim(jnp.zeros((n_all,) + v.shape[1:], v.dtype), v, off, 0)
+
+        u, logp = actor_net.sample(place(mean), place(log_std), key)
+        return jax.lax.dynamic_slice_in_dim(u, off, n, 0), jax.lax.dynamic_slice_in_dim(logp, off, n, 0)
 
     # ---- pieces ------------------------------------------------------------------------------------------------
     def features(encoder_p, lang_p, obs, proprio, task, key=None):
@@ -168,9 +203,10 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
 
     def _critic_target(state, batch, k_aug, k_pi, k_sub, hp):
         p, t = state.params, state.target
+        k_aug = _device_key(k_aug) if augment else k_aug
         x_next = jax.lax.stop_gradient(features(p.encoder, p.lang, batch.next_obs, batch.next_proprio, batch.task,
                                                 k_aug))
-        u_next, logp_next = sample_residual(p.actor, x_next, batch.next_base_action, k_pi)
+        u_next, logp_next = _sample_batch(p.actor, x_next, batch.next_base_action, k_pi)
         a_next = combine(batch.next_base_action, u_next, hp.residual_scale)
         xt_next = features(t.encoder, t.lang, batch.next_obs, batch.next_proprio, batch.task, k_aug)
         heads = jax.random.permutation(k_sub, N)[:M]  # M of N without replacement
@@ -192,10 +228,11 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
         # keys [4]: target augmentation, next-action sample, target-head subset, online augmentation (one split
         # per step: on a GPU the update is launch-bound, and every split is a kernel)
         y = _critic_target(state, batch, keys[0], keys[1], keys[2], hp)
-        k_aug = keys[3]
+        k_aug = _device_key(keys[3]) if augment else keys[3]
         p = state.params
         group = CriticGroup(p.critic, p.encoder, p.lang)
         (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(group, y, batch, k_aug)
+        grads = _mean(grads)
         updates, copt = opt.update(grads, state.critic_opt, group, lr=hp.critic_lr,
                                    weight_decay=hp.critic_weight_decay if cfg.use_weight_decay else 0.0,
                                    max_grad_norm=hp.max_grad_norm if cfg.use_grad_clip else None)
@@ -203,7 +240,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
         target = polyak(state.target, group, hp.tau)
         state = state._replace(params=p._replace(critic=group.critic, encoder=group.encoder, lang=group.lang),
                                target=target, critic_opt=copt, step=state.step + 1)
-        metrics = {"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
+        metrics = _mean({"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)})
         if cfg.use_grad_clip:
             metrics["critic_grad_norm"] = adam_lib.global_norm(grads)
         return state, metrics
@@ -215,8 +252,9 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
 
     def _actor_loss(params, log_temp, batch, k_aug, k_pi, hp):
         # features through stop_gradient: encoder and language projection learn from the critic loss only
+        k_aug = _device_key(k_aug) if augment else k_aug
         x = jax.lax.stop_gradient(features(params.encoder, params.lang, batch.obs, batch.proprio, batch.task, k_aug))
-        u, logp = sample_residual(params.actor, x, batch.base_action, k_pi)
+        u, logp = _sample_batch(params.actor, x, batch.base_action, k_pi)
         a = combine(batch.base_action, u, hp.residual_scale)
         q = jnp.mean(critic_net.apply(jax.lax.stop_gradient(params.critic), x, a), axis=0)
         temp = jax.lax.stop_gradient(jnp.exp(log_temp))
@@ -233,11 +271,12 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
             return _actor_loss(p._replace(actor=actor_p), state.log_temp, batch, keys[0], keys[1], hp)
 
         (loss, aux), grads = jax.value_and_grad(loss_of_actor, has_aux=True)(p.actor)
+        grads = _mean(grads)
         updates, aopt = opt.update(grads, state.actor_opt, p.actor, lr=hp.actor_lr,
                                    weight_decay=hp.actor_weight_decay if cfg.use_weight_decay else 0.0,
                                    max_grad_norm=hp.max_grad_norm if cfg.use_grad_clip else None)
         actor_p = adam_lib.apply_updates(p.actor, updates)
-        entropy = -jnp.mean(aux["log_prob"])
+        entropy = _mean(-jnp.mean(aux["log_prob"]))  # global-batch entropy: the same temperature step everywhere
         log_temp, topt = state.log_temp, state.temp_opt
         if cfg.learn_temperature:
             gap = jax.lax.stop_gradient(entropy - hp.target_entropy)
@@ -246,8 +285,8 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
             log_temp = log_temp + t_updates
         state = state._replace(params=p._replace(actor=actor_p), log_temp=log_temp, actor_opt=aopt,
                                temp_opt=topt, actor_step=state.actor_step + 1)
-        metrics = {"actor_loss": loss, "entropy": entropy, "temperature": jnp.exp(log_temp),
-                   "q_pi": jnp.mean(aux["q_pi"]), "residual_abs": aux["residual_abs"]}
+        metrics = {"actor_loss": _mean(loss), "entropy": entropy, "temperature": jnp.exp(log_temp),
+                   "q_pi": _mean(jnp.mean(aux["q_pi"])), "residual_abs": _mean(aux["residual_abs"])}
         return state, metrics
 
     # ---- one update call: utd critic steps, an actor step after every actor_every ---------------------------------
@@ -267,7 +306,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
         def critic_body(st, xs):
             k, b = xs
             if sampled:
-                b = batches(k[0])
+                b = batches(_device_key(k[0]))  # each device draws from its own replay slice
             return _critic_step(st, b, k[1:], hp)
 
         def group_body(st, xs):
@@ -275,7 +314,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig()) -> Learner:
             st, cm = jax.lax.scan(critic_body, st, (k[:K], b))
             k_actor = k[K]
             if sampled:
-                b_actor = batches(k_actor[0])
+                b_actor = batches(_device_key(k_actor[0]))
             else:
                 b_actor = jax.tree.map(lambda x: x[-1], b)  # the group's last minibatch (as RLPD)
             st, am = _actor_step(st, b_actor, k_actor[1:3], hp)

@@ -78,10 +78,13 @@ class TrainState(NamedTuple):
     updates: jax.Array  # int32 learner update calls so far
 
 
-def make_train(cfg: TrainConfig, ws: Workspace | None = None):
+def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
+    """``axis_name`` (default None: one device): build the per-device program for ``shard_map`` over that mesh
+    axis, ``cfg`` being one device's share; handed to ``make_loop`` and ``make_learner``. Use
+    ``findjax.train.sharding.make_sharded_train`` rather than calling this with an axis name yourself."""
     ws = Workspace(cfg.sim) if ws is None else ws
     W = cfg.num_workspaces
-    learner = make_learner(cfg.learner)
+    learner = make_learner(cfg.learner, axis_name=axis_name)
     policy = make_residual_policy(learner)
     base_reset, base_act = make_base_policy(cfg.imperfection)
 
@@ -91,7 +94,8 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None):
 
     loop_init, loop_step = make_loop(ws, W, base_reset, base_act, layout=cfg.layout, window=cfg.window,
                                      stale_episodes=cfg.stale_episodes,
-                                     per_workspace_history=cfg.per_workspace_history, action_fn=action_fn)
+                                     per_workspace_history=cfg.per_workspace_history, action_fn=action_fn,
+                                     axis_name=axis_name)
     spec = R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim,
                              cfg.learner.act_dim)
 
