@@ -19,7 +19,6 @@ import time
 
 import findjax  # noqa: F401
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from findjax.agent.loop import LoopParams, make_loop

@@ -17,11 +17,48 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def _train_overrides(args) -> dict:
+    from findjax.train.config import merge, parse_overrides
+
+    over: dict = {}
+    if args.config:
+        with open(args.config) as f:
+            over = json.load(f)
+        if not isinstance(over, dict):
+            raise SystemExit(f"--config {args.config}: a JSON object of sections expected")
+    over = merge(over, parse_overrides(args.set))
+    for flag, key in (("chunks", "chunks"), ("seeds", "seeds"), ("seed", "seed")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over = merge(over, {"run": {key: v}})
+    return over
+
+
+def _parse_variants(items) -> dict | None:
+    """``name`` or ``name:section.field=value,section.field=value`` -> {name: nested overrides}."""
+    from findjax.train.config import parse_overrides
+
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, _, rest = item.partition(":")
+        out[name] = parse_overrides([kv for kv in rest.split(",") if kv]) if rest else {}
+    return out
+
+
 def _cmd_train(args) -> int:
     from findjax.train import run
+    from findjax.train.config import ConfigError
 
-    res = run.run(preset=args.preset, chunks=args.chunks, seed=args.seed, out=args.out)
-    print(json.dumps(res, indent=1))
+    try:
+        res = run.run(preset=args.preset, overrides=_train_overrides(args), out=args.out,
+                      variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume)
+    except ConfigError as e:
+        print(f"findjax {args.cmd}: configuration error: {e}", file=sys.stderr)
+        return 2
+    res.pop("state", None)
+    print(json.dumps({k: res[k] for k in ("run", "chunks_done", "last_eval", "wall_s_this_process")}, indent=1))
     return 0
 
 
@@ -34,19 +71,54 @@ def _cmd_demos(args) -> int:
 def _cmd_stats(args) -> int:
     from findjax.agent import stats
 
-    return stats.main([args.run] + (["--seconds-per-step", str(args.seconds_per_step)] if args.seconds_per_step else []))
+    extra = (["--seconds-per-step", str(args.seconds_per_step)] if args.seconds_per_step else [])
+    return stats.main([args.run, "--member", str(args.member)] + extra)
+
+
+def _cmd_plot(args) -> int:
+    from findjax import analysis
+
+    run = analysis.load_run(args.run)
+    for p in analysis.plot_run(run, args.out, member=args.member):
+        print(p)
+    print(json.dumps(analysis.final_table(run), indent=1))
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    from findjax.train import run as run_mod
+
+    res = run_mod.evaluate_checkpoint(args.run, step=args.step, rollouts=args.rollouts, seed=args.seed)
+    print(json.dumps(res, indent=1))
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="findjax", description="FIND in MJX: agentic reset-free residual RL, batched.")
     sub = p.add_subparsers(dest="cmd", required=True)
 
+    def train_args(t, out):
+        t.add_argument("--preset", default="cpu", help="cpu (default, minutes on a laptop) or gpu")
+        t.add_argument("--config", default=None, help="JSON file of overrides: {section: {field: value}}")
+        t.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                       help="override one field, e.g. train.num_workspaces=8, hparams.gate_on=0, loop.eps=0.1, "
+                            "run.eval_every=2000 (repeatable)")
+        t.add_argument("--chunks", type=int, default=None, help="jitted chunks to run (run.chunks)")
+        t.add_argument("--seeds", type=int, default=None, help="seeds, vmapped in one program (run.seeds)")
+        t.add_argument("--seed", type=int, default=None, help="first seed (run.seed)")
+        t.add_argument("--out", default=out, help="run folder")
+        t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+
     t = sub.add_parser("train", help="FIND training (fused jitted loop); the default is a small CPU run")
-    t.add_argument("--preset", default="cpu", help="cpu (default, minutes on a laptop) or gpu")
-    t.add_argument("--chunks", type=int, default=6, help="jitted chunks to run")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--out", default="runs/train")
+    train_args(t, "runs/train")
     t.set_defaults(fn=_cmd_train)
+
+    sw = sub.add_parser("sweep", help="several variants x seeds of traced values in one vmapped training program")
+    train_args(sw, "runs/sweep")
+    sw.add_argument("--variant", action="append", required=True, metavar="NAME[:SECTION.FIELD=VALUE,...]",
+                    help="e.g. --variant full --variant no_curriculum:loop.use_curriculum=0 "
+                         "--variant no_gate:hparams.gate_on=0 (only hparams.* and loop.* may differ)")
+    sw.set_defaults(fn=_cmd_train)
 
     r = sub.add_parser("rollout", help="short batched rollout of the workspace: throughput + a rendered clip")
     r.add_argument("--workspaces", type=int, default=8)
@@ -62,9 +134,28 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(fn=_cmd_demos)
 
     s = sub.add_parser("stats", help="autonomy statistics (the paper's Table 1) of a run")
-    s.add_argument("run", help="a run's episodes .npz")
+    s.add_argument("run", help="a run folder, or a run's episodes .npz")
+    s.add_argument("--member", type=int, default=0)
     s.add_argument("--seconds-per-step", type=float, default=None)
     s.set_defaults(fn=_cmd_stats)
+
+    pl = sub.add_parser("plot", help="the paper's figures (learning curves, task sampling, per task) of a run")
+    pl.add_argument("run", help="a run folder")
+    pl.add_argument("--out", default=None, help="figure folder (default: RUN/figures)")
+    pl.add_argument("--member", type=int, default=0, help="member for the per-member figures")
+    pl.set_defaults(fn=_cmd_plot)
+
+    ev = sub.add_parser("eval", help="independent evaluation of a run's checkpoint (oracle judge, fresh layouts)")
+    ev.add_argument("run", help="a run folder")
+    ev.add_argument("--step", type=int, default=None, help="checkpoint (chunk) to load; default the latest")
+    ev.add_argument("--rollouts", type=int, default=None, help="episodes per task (default: the run's)")
+    ev.add_argument("--seed", type=int, default=12345)
+    ev.set_defaults(fn=_cmd_eval)
+
+    from findjax.adapters import robot_loop, vlm_eval  # light imports: jax starts only when a command runs
+
+    robot_loop.register(sub)
+    vlm_eval.register(sub)
     return p
 
 

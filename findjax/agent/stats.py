@@ -215,13 +215,34 @@ def stats_from_npz(path: str, seconds_per_step: float | None = None) -> Autonomy
     return autonomy_stats(flags, category, seconds_per_step=seconds_per_step, **kw)
 
 
+def stats_from_run(run_dir: str, member: int = 0) -> AutonomyStats:
+    """Table-1 statistics of one member of a ``findjax train`` run folder (its ``episodes/`` records)."""
+    import json
+    import pathlib
+
+    from findjax.train.run import load_episodes
+
+    ep = load_episodes(run_dir)
+    sel = ep["member"] == member
+    if not sel.any():
+        raise ValueError(f"{run_dir}: no episodes of member {member}")
+    ctrl_dt = json.loads((pathlib.Path(run_dir) / "config.json").read_text())["train"]["sim"]["ctrl_dt"]
+    e = {k: v[sel] for k, v in ep.items()}
+    return autonomy_stats(e["intervention"].astype(bool), e["category"], workspace=e["workspace"],
+                          episode_index=e["step"], steps=e["steps"], seconds_per_step=ctrl_dt)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m findjax.agent.stats", description=__doc__.splitlines()[0])
-    ap.add_argument("run", help=f".npz with per-episode arrays: {', '.join(FIELDS)}")
+    ap = argparse.ArgumentParser(prog="findjax stats", description=__doc__.splitlines()[0])
+    ap.add_argument("run", help=f"a `findjax train` run folder, or an .npz with per-episode arrays: {', '.join(FIELDS)}")
+    ap.add_argument("--member", type=int, default=0, help="run folder: which member (variant x seed)")
     ap.add_argument("--seconds-per-step", type=float, default=None, help="control period, for time without timestamps")
     ap.add_argument("--no-paper", action="store_true", help="leave out the paper's column")
     a = ap.parse_args(argv)
-    print(format_table(stats_from_npz(a.run, a.seconds_per_step), paper=not a.no_paper))
+    import os
+
+    st = stats_from_run(a.run, a.member) if os.path.isdir(a.run) else stats_from_npz(a.run, a.seconds_per_step)
+    print(format_table(st, paper=not a.no_paper))
     return 0
 
 

@@ -14,8 +14,8 @@ correct:
 - noise: Gaussian noise of std ``noise_m`` on every commanded position.
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
-The default values are a first setting, NOT yet calibrated to the paper's ~55 % mean: the calibration
-(``experiments/calibrate_base.py --episodes 1000`` on a GPU) has not been run.
+Measured (H100, 1024 fresh layouts per task, experiments/RESULTS.md): the defaults give a 63.0 % mean, above the
+paper's ~55 %, with the drawer pair near 99 % and stack / unhang at 23 % / 13 %: not yet calibrated to 50-60 %.
 """
 from __future__ import annotations
 

@@ -67,6 +67,11 @@ class SimConfig:
     ee_high: tuple = (0.85, 0.45, 0.55)
     scene_xml: str = str(SCENE_XML)
 
+    def __post_init__(self):
+        ok = (None, "default", "high", "highest", "tensorfloat32", "float32", "bfloat16", "bfloat16_3x", "fastest")
+        if self.matmul_precision not in ok:
+            raise ValueError(f"SimConfig.matmul_precision: one of {ok}, got {self.matmul_precision!r}")
+
 
 class WorkspaceState(NamedTuple):
     data: mjx.Data

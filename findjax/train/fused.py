@@ -127,7 +127,10 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
                          env_steps=st.env_steps + 1)
 
         # learner: utd critic updates every update_every vectorised steps, once enough data is in
-        ready = (online.size >= cfg.min_online) & (st.env_steps % cfg.update_every == 0)
+        size = online.size if axis_name is None else jax.lax.pmin(online.size, axis_name)
+        # sharded: every device starts updating on the same step (the smallest replay slice decides), or the
+        # devices' gradient all-reduce inside the update would wait on a device that skipped it
+        ready = (size >= cfg.min_online) & (st.env_steps % cfg.update_every == 0)
         batch_fn = R.make_batch_fn(st.offline, online, cfg.learner.batch_size,
                                    jnp.where(st.offline.size > 0, hp.offline_fraction, 0.0))
 
@@ -140,7 +143,7 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
         lstate, lm = jax.lax.cond(ready, do_update, lambda ls: (ls, empty), st.learner)
         st = st._replace(learner=lstate, updates=st.updates + ready)
         metrics = {"ended": ev.ended, "task": ev.task, "success": ev.success, "reward": ev.reward,
-                   "intervention": ev.intervention, "category": ev.category, "updated": ready,
+                   "intervention": ev.intervention, "category": ev.category, "ep_len": ev.ep_len, "updated": ready,
                    "learner": lm, "residual_norm": jnp.linalg.norm(a_exec - a_base, axis=-1).mean()}
         return st, metrics
 

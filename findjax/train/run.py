@@ -1,118 +1,354 @@
-"""``findjax train``: the host loop around the fused, jitted training chunk.
+"""``findjax train`` / ``findjax sweep``: the host loop around the fused, jitted training chunk.
 
-The host only logs and draws progress: every chunk it writes one JSONL record (online steps, episodes, rolling
-success over the last K judged outcomes, interventions, learner losses) into the run folder, which also holds the
-resolved configuration. The default (no arguments) is a small CPU run; ``--preset gpu`` is the GPU scale.
+One run folder holds everything a run produces:
 
-Still missing (tracked in the training issue): periodic independent evaluation inside the run, checkpoints and
-exact resume, the asynchronous collector/learner mode, sweeps over seeds from the command line.
+- ``config.json``   the resolved configuration (preset + overrides, every field), the members of the run (variant x
+                    seed) and the scale conventions;
+- ``metrics.jsonl`` one record per chunk and member: online steps, episodes, rolling success over the last K judged
+                    outcomes, the curriculum's per-task p_i, interventions by category, learner losses, throughput;
+- ``evals.jsonl``   one record per independent evaluation and member: per-task and mean oracle success over
+                    ``run.eval_rollouts`` fresh-layout episodes per task (no exploration, excluded from replay and
+                    curriculum), at step 0 and every ``run.eval_every`` online steps, and at the end;
+- ``checkpoints/``  the complete training state (parameters, optimiser states, targets, replays, curriculum, loop and
+                    simulator state, counters) every ``run.checkpoint_every`` chunks, atomic, no pickle;
+- ``summary.json``  the last records and the wall time.
+
+Members: every variant (a named set of traced values: hparams and loop params) times every seed runs in ONE vmapped
+program, so a 3-variant x 5-seed study is one compiled chunk. Seed i of every variant uses the same key
+(``fold_in(PRNGKey(run.seed), i)``): variants are compared on paired seeds. The chunk key of chunk c is
+``fold_in(seed key, c)``, so a resumed run (``resume=True``) continues bit-identically on the same machine.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import time
+from typing import Mapping, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from findjax.agent.loop import LoopParams
-from findjax.rl.config import LearnerConfig, default_hparams, ee_pose_space
-from findjax.sim.workspace import SimConfig
-from findjax.train.fused import TrainConfig, make_train
+from findjax.agent import curriculum as C
+from findjax.agent.evaluate import make_evaluator
+from findjax.agent.stats import CATEGORIES
+from findjax.io.checkpoint import CheckpointManager
+from findjax.io.metrics import MetricLogger
+from findjax.policy.base import make_base_policy
+from findjax.policy.residual import make_residual_policy
+from findjax.rl import encoders as E
+from findjax.rl.config import Hparams
+from findjax.rl.redq import make_learner
+from findjax.sim.workspace import Workspace
+from findjax.tasks import NAMES
+from findjax.train.config import ConfigError, Resolved, parse_overrides, resolve, to_jsonable
+from findjax.train.fused import make_train
 
-PRESETS = {
-    # finishes on a laptop CPU in minutes (most of it compiling)
-    "cpu": dict(num_workspaces=4, chunk_steps=50, min_online=64, online_capacity=20_000,
-                learner=dict(hidden=(64, 64), batch_size=64, utd=2, actor_every=2)),
-    # one GPU: thousands of workspaces, the paper's learner sizes
-    "gpu": dict(num_workspaces=2048, chunk_steps=100, min_online=4096, online_capacity=1_000_000,
-                learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20)),
-}
-
-
-def build_config(preset: str = "cpu", **overrides) -> TrainConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"preset: one of {sorted(PRESETS)}, got {preset!r}")
-    p = dict(PRESETS[preset])
-    lk = dict(p.pop("learner"))
-    lk.update(overrides.pop("learner", {}))
-    unknown = set(overrides) - {f.name for f in dataclasses.fields(TrainConfig)}
-    if unknown:
-        raise ValueError(f"unknown TrainConfig field(s): {sorted(unknown)}")
-    p.update(overrides)
-    space = ee_pose_space(pos_low=SimConfig().ee_low, pos_high=SimConfig().ee_high)
-    return TrainConfig(learner=LearnerConfig(action_space=space, **lk), **p)
+EVAL_SALT = 1_000_003  # eval keys: fold_in(fold_in(seed key, EVAL_SALT), eval index), apart from the chunk keys
 
 
-def _jsonable(x):
-    if dataclasses.is_dataclass(x):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(x).items()}
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (tuple, list)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x if isinstance(x, (int, float, str, bool, type(None))) else repr(x)
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def run(preset: str = "cpu", chunks: int = 6, seed: int = 0, out: str = "runs/train", quiet: bool = False) -> dict:
-    cfg = build_config(preset)
-    hp = default_hparams(cfg.learner)
-    lp = LoopParams()
+def members_of(res: Resolved, variants: Mapping[str, Mapping] | None) -> tuple[list[dict], Hparams, object]:
+    """Expand variants x seeds into members and stacked (Hparams, LoopParams) with one row per member.
+
+    A variant is ``{"hparams": {...}, "loop": {...}}`` of traced values only (shapes cannot vary within a program).
+    """
+    variants = dict(variants or {"default": {}})
+    rows, hps, lps = [], [], []
+    for name, over in variants.items():
+        over = dict(over or {})
+        bad = sorted(set(over) - {"hparams", "loop"})
+        if bad:
+            raise ConfigError(f"variant {name!r}: only hparams.* and loop.* values can differ between members of "
+                              f"one run (one compiled program); got {bad}")
+        vr = resolve_variant(res, over, name)
+        for i in range(res.run.seeds):
+            rows.append({"member": len(rows), "variant": name, "seed_index": i, "overrides": over})
+            hps.append(vr.hparams)
+            lps.append(vr.loop)
+    return rows, _stack(hps), _stack(lps)
+
+
+def resolve_variant(res: Resolved, over: Mapping, name: str) -> Resolved:
+    from findjax.train.config import merge
+
+    try:
+        return resolve(res.preset, merge(res.overrides, over))
+    except ConfigError as e:
+        raise ConfigError(f"variant {name!r}: {e}") from None
+
+
+def resolve_run(preset: str = "cpu", overrides: Mapping | Sequence[str] | None = None) -> Resolved:
+    """``resolve`` that also accepts ``["section.field=value", ...]`` strings."""
+    if overrides is not None and not isinstance(overrides, Mapping):
+        overrides = parse_overrides(overrides)
+    return resolve(preset, overrides)
+
+
+class Trainer:
+    """The compiled programs of one run (shared by runs of the same static configuration, e.g. in tests)."""
+
+    def __init__(self, res: Resolved, num_members: int):
+        cfg = res.train
+        self.cfg, self.run_cfg, self.S = cfg, res.run, num_members
+        self.ws = ws = Workspace(cfg.sim)
+        init, chunk = make_train(cfg, ws)
+        self.init = jax.jit(jax.vmap(init))
+        self.chunk = jax.jit(jax.vmap(chunk), donate_argnums=0)
+        learner = make_learner(cfg.learner)
+        policy = make_residual_policy(learner)
+        base_reset, base_act = make_base_policy(cfg.imperfection)
+
+        def action_fn(a_base, z, task, key, params, hp):  # the deterministic residual policy, gate included
+            a, _ = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, False)
+            return a
+
+        self.evaluate = None  # run.eval_rollouts = 0: no independent evaluation (nothing traced or compiled)
+        if res.run.eval_rollouts > 0:
+            evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn)
+            self.evaluate = jax.jit(jax.vmap(evaluate))
+        window = cfg.window
+        self.curriculum_from = jax.jit(jax.vmap(
+            lambda s, f: C.init_from_outcomes(s, f, num_scopes=cfg.num_workspaces if cfg.per_workspace_history
+                                              else 1, window=window)))
+
+
+def _flat(rec: Mapping, prefix: str = "") -> dict:
+    """Nested dicts -> ``a/b`` keys (the metrics files hold scalars); lists stay (spread by the logger)."""
+    out = {}
+    for k, v in rec.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flat(v, key + "/"))
+        elif v is not None:  # a missing value (no update yet, no episode) is left out
+            out[key] = v
+    return out
+
+
+EPISODE_FIELDS = ("member", "workspace", "step", "task", "success", "reward", "intervention", "category", "steps")
+
+
+def _save_episodes(path: pathlib.Path, m: Mapping, step0: int) -> None:
+    """Every episode that ended in the chunk, one row each (all members): the run's Table-1 record.
+
+    ``step`` is the vectorised step at which it ended, ``steps`` its length, ``reward`` the judge's verdict and
+    ``success`` the oracle's; ``intervention``/``category`` the scene recovery after it (category -1 if none)."""
+    from findjax.io.atomic import atomic_write
+
+    ended = np.asarray(m["ended"])  # [S, T, W]
+    s_i, t_i, w_i = np.nonzero(ended)
+    cols = {"member": s_i, "workspace": w_i, "step": t_i + step0 + 1}
+    for k, src in (("task", "task"), ("success", "success"), ("reward", "reward"), ("intervention", "intervention"),
+                   ("category", "category"), ("steps", "ep_len")):
+        cols[k] = np.asarray(m[src])[s_i, t_i, w_i]
+    atomic_write(path, lambda tmp: np.savez(open(tmp, "wb"), **{k: cols[k] for k in EPISODE_FIELDS}))
+
+
+def load_episodes(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """All episode rows of a run folder (``episodes/chunk_*.npz``), in chunk order."""
+    files = sorted(pathlib.Path(run_dir, "episodes").glob("chunk_*.npz"))
+    if not files:
+        raise FileNotFoundError(f"{run_dir}: no episodes/chunk_*.npz")
+    parts = [dict(np.load(f, allow_pickle=False)) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in EPISODE_FIELDS}
+
+
+def _write_text(path: pathlib.Path, text: str) -> None:
+    from findjax.io.atomic import atomic_write
+
+    atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text))
+
+
+def _member_keys(seed: int, rows: list[dict]) -> jax.Array:
+    base = jax.random.PRNGKey(seed)
+    return jnp.stack([jax.random.fold_in(base, r["seed_index"]) for r in rows])
+
+
+def _fold(keys, i: int):
+    return jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)
+
+
+def run(
+    preset: str = "cpu",
+    overrides: Mapping | Sequence[str] | None = None,
+    out: str = "runs/train",
+    variants: Mapping[str, Mapping] | None = None,
+    resume: bool = False,
+    quiet: bool = False,
+    trainer: Trainer | None = None,
+    stop_after_chunks: int | None = None,
+) -> dict:
+    """Run (or resume) a training run into the folder ``out``; returns the summary.
+
+    ``stop_after_chunks`` stops early after that many chunks of this call (tests); the run stays resumable.
+    """
+    res = resolve_run(preset, overrides)
+    rows, hp, lp = members_of(res, variants)
+    rc, cfg, S, W = res.run, res.train, len(rows), res.train.num_workspaces
     outdir = pathlib.Path(out)
-    outdir.mkdir(parents=True, exist_ok=True)
-    W = cfg.num_workspaces
+    ckpts = CheckpointManager(outdir / "checkpoints", keep=rc.keep_checkpoints)
     conventions = {
         "online_step": "one transition of one workspace (the paper's unit on one robot)",
         "online_steps_per_vectorised_step": W,
+        "online_steps_per_chunk": W * cfg.chunk_steps,
         "critic_updates_per_vectorised_step": cfg.learner.utd / cfg.update_every,
         "critic_updates_per_transition": cfg.learner.utd / (cfg.update_every * W),
+        "members": "variants x seeds, vmapped in one program; metrics and evals are per member",
     }
-    (outdir / "config.json").write_text(json.dumps({"preset": preset, "seed": seed, "config": _jsonable(cfg),
-                                                    "hparams": {k: float(v) for k, v in hp._asdict().items()},
-                                                    "loop_params": {k: float(v) for k, v in lp._asdict().items()},
-                                                    "conventions": conventions}, indent=1))
-    init, chunk = make_train(cfg)
-    key = jax.random.PRNGKey(seed)
-    key, k0 = jax.random.split(key)
-    t0 = time.perf_counter()
-    state = jax.jit(init)(k0, hp, lp)
-    step = jax.jit(chunk, donate_argnums=0)
-    window: list[tuple[int, bool]] = []
-    log = open(outdir / "metrics.jsonl", "a")
-    rec = {}
-    for c in range(chunks):
-        key, kc = jax.random.split(key)
+    dev = jax.devices()[0]
+    config = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "preset": preset, "overrides": to_jsonable(res.overrides), "run": to_jsonable(rc),
+              "train": to_jsonable(cfg), "members": rows,
+              "hparams": [{k: float(v[i]) for k, v in hp._asdict().items()} for i in range(S)],
+              "loop_params": [{k: float(v[i]) for k, v in lp._asdict().items()} for i in range(S)],
+              "conventions": conventions}
+    cfg_path = outdir / "config.json"
+    latest = ckpts.latest()
+    if resume:
+        if not cfg_path.exists():
+            raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
+        old = json.loads(cfg_path.read_text())
+        diff = sorted(k for k in config if k != "device" and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
+        if diff:
+            raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
+    elif latest is not None or (outdir / "metrics.jsonl").exists():
+        raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
+    outdir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _write_text(cfg_path, json.dumps(config, indent=1))
+
+    tr = trainer or Trainer(res, S)
+    keys = _member_keys(rc.seed, rows)
+    eval_keys = _fold(keys, EVAL_SALT)
+    t_start = time.perf_counter()
+
+    state = tr.init(_fold(keys, 0x5EED), hp, lp)
+    start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
+    if resume and latest is not None:
+        restored = ckpts.restore(latest, like={"state": state})
+        state = restored.tree["state"]
+        start_chunk, windows, evals_done = restored.meta["chunk"], restored.meta["windows"], restored.meta["evals"]
+    metrics_log = MetricLogger(outdir / "metrics.jsonl", resume_step=start_chunk * W * cfg.chunk_steps if resume else None)
+    evals_log = MetricLogger(outdir / "evals.jsonl", resume_step=start_chunk * W * cfg.chunk_steps if resume else None)
+
+    def do_eval(st, index: int, online: int):
+        if tr.evaluate is None:
+            return None, []
+        t0 = time.perf_counter()
+        r = tr.evaluate(_fold(eval_keys, index), st.learner.params, hp)
+        succ, feas = np.asarray(r.success), np.asarray(r.feasible)  # [S, 8, E]
+        dt = time.perf_counter() - t0
+        recs = []
+        for i in range(S):
+            n = feas[i].sum(1)
+            rate = (succ[i] & feas[i]).sum(1) / np.maximum(n, 1)
+            rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"],
+                   "eval_index": index, "online_steps": online, "mean_success": float(rate.mean()),
+                   "success": {NAMES[t]: float(rate[t]) for t in range(8)},
+                   "episodes": {NAMES[t]: int(n[t]) for t in range(8)}, "eval_s": round(dt, 2)}
+            evals_log.log(online, _flat(rec))
+            recs.append(rec)
+        return r, recs
+
+    last_eval = []
+    if start_chunk == 0:
+        r0, last_eval = do_eval(state, 0, 0)
+        evals_done = 1
+        if rc.init_curriculum_from_eval and r0 is not None:
+            curr = tr.curriculum_from(jnp.asarray(r0.success, jnp.float32), r0.feasible)
+            state = state._replace(loop=state.loop._replace(curriculum=curr))
+        if not quiet and last_eval:
+            print(f"eval 0 (base policy): mean success {np.mean([e['mean_success'] for e in last_eval]):.3f}",
+                  flush=True)
+
+    rec_last, done_here = [], 0
+    for c in range(start_chunk, rc.chunks):
         tc = time.perf_counter()
-        state, m = step(state, kc, hp, lp)
+        state, m = tr.chunk(state, _fold(keys, c + 1), hp, lp)
         m = jax.device_get(m)
         dt = time.perf_counter() - tc
-        ended, succ, task = np.asarray(m["ended"]), np.asarray(m["reward"]) > 0.5, np.asarray(m["task"])
-        for t, w in zip(*np.nonzero(ended)):
-            window.append((int(task[t, w]), bool(succ[t, w])))
-        window = window[-cfg.window:]
-        lm = {k: float(np.asarray(v)[np.asarray(m["updated"])].mean()) if np.asarray(m["updated"]).any() else None
-              for k, v in m["learner"].items()}
-        rec = {
-            "chunk": c, "online_steps": int(state.env_steps) * W, "vectorised_steps": int(state.env_steps),
-            "critic_updates": int(state.updates) * cfg.learner.utd,
-            "episodes": int(np.asarray(state.loop.episodes).sum()),
-            "rolling_success": float(np.mean([s for _, s in window])) if window else None,
-            "interventions": np.asarray(state.loop.interventions).sum(0).tolist(),
-            "online_replay": int(state.online.size), "refused_transitions": int(state.online.refused),
-            "residual_norm": float(np.asarray(m["residual_norm"]).mean()), "learner": lm,
-            "chunk_s": round(dt, 2), "env_steps_per_s": round(cfg.chunk_steps * W / dt, 1),
-        }
-        log.write(json.dumps(rec) + "\n")
-        log.flush()
+        online = (c + 1) * W * cfg.chunk_steps
+        ended, judged, oracle, task = (np.asarray(m[k]) for k in ("ended", "reward", "success", "task"))
+        p_task = np.asarray(C.success_rate(state.loop.curriculum))  # [S, scopes, 8]
+        interv = np.asarray(state.loop.interventions).sum(1)  # [S, 4]
+        rec_last = []
+        for i in range(S):
+            t_idx, w_idx = np.nonzero(ended[i])  # time-major, then workspace index: the curriculum's order
+            windows[i] = (windows[i] + [int(judged[i, t, w] > 0.5) for t, w in zip(t_idx, w_idx)])[-cfg.window:]
+            upd = np.asarray(m["updated"][i])
+            lm = {k: (float(np.asarray(v[i])[upd].mean()) if upd.any() else None) for k, v in m["learner"].items()}
+            rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"], "chunk": c,
+                   "online_steps": online, "vectorised_steps": int(state.env_steps[i]),
+                   "critic_updates": int(state.updates[i]) * cfg.learner.utd,
+                   "episodes": int(np.asarray(state.loop.episodes[i]).sum()),
+                   "episodes_this_chunk": int(len(t_idx)),
+                   "oracle_success_this_chunk": float(oracle[i][ended[i]].mean()) if len(t_idx) else None,
+                   "rolling_success": float(np.mean(windows[i])) if windows[i] else None,
+                   "curriculum_p": {NAMES[t]: float(p_task[i, 0, t]) for t in range(8)},
+                   "tasks_sampled": np.bincount(task[i][ended[i]], minlength=8).tolist() if len(t_idx) else [0] * 8,
+                   "interventions": {CATEGORIES[k]: int(interv[i, k]) for k in range(4)},
+                   "online_replay": int(state.online.size[i]), "refused_transitions": int(state.online.refused[i]),
+                   "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()), "learner": lm,
+                   "chunk_s": round(dt, 3), "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
+            metrics_log.log(online, _flat(rec))
+            rec_last.append(rec)
+        _save_episodes(outdir / "episodes" / f"chunk_{c:06d}.npz", m, c * cfg.chunk_steps)
+        prev = c * W * cfg.chunk_steps
+        due = rc.eval_every > 0 and online // rc.eval_every > prev // rc.eval_every
+        if due or c + 1 == rc.chunks:
+            _, last_eval = do_eval(state, evals_done, online)
+            evals_done += 1
         if not quiet:
-            print(f"chunk {c + 1}/{chunks}  online steps {rec['online_steps']}  episodes {rec['episodes']}  "
-                  f"rolling success {rec['rolling_success']}  {rec['env_steps_per_s']} env-steps/s "
-                  f"({dt:.1f} s)", flush=True)
-    log.close()
-    summary = dict(rec, wall_s=round(time.perf_counter() - t0, 1), run=str(outdir), conventions=conventions)
-    (outdir / "summary.json").write_text(json.dumps(summary, indent=1))
+            rs = [r["rolling_success"] for r in rec_last if r["rolling_success"] is not None]
+            ev = (f"  eval {np.mean([e['mean_success'] for e in last_eval]):.3f}"
+                  if (due or c + 1 == rc.chunks) and last_eval else "")
+            print(f"chunk {c + 1}/{rc.chunks}  online steps {online}  episodes {rec_last[0]['episodes']}  "
+                  f"rolling success {np.mean(rs) if rs else float('nan'):.3f}{ev}  "
+                  f"{rec_last[0]['env_steps_per_s']:.0f} env-steps/s ({dt:.1f} s)", flush=True)
+        if (rc.checkpoint_every and (c + 1) % rc.checkpoint_every == 0) or c + 1 == rc.chunks:
+            ckpts.save(c + 1, {"state": state}, {"chunk": c + 1, "windows": windows, "evals": evals_done})
+        done_here += 1
+        if stop_after_chunks is not None and done_here >= stop_after_chunks:
+            break
+    metrics_log.close()
+    evals_log.close()
+    summary = {"run": str(outdir), "chunks_done": start_chunk + done_here, "members": rows,
+               "last_metrics": rec_last, "last_eval": last_eval,
+               "wall_s_this_process": round(time.perf_counter() - t_start, 1), "conventions": conventions}
+    _write_text(outdir / "summary.json", json.dumps(summary, indent=1))
+    summary["state"] = state
     return summary
+
+
+def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | None = None, seed: int = 12345,
+                        trainer: Trainer | None = None) -> dict:
+    """Independent evaluation of a run folder's checkpoint: per member, per-task and mean oracle success over
+    ``rollouts`` fresh-layout episodes per task (default: the run's ``eval_rollouts``), keys from ``seed``."""
+    p = pathlib.Path(run_dir)
+    config = json.loads((p / "config.json").read_text())
+    over = dict(config["overrides"])
+    if rollouts is not None:
+        over = {**over, "run": {**over.get("run", {}), "eval_rollouts": int(rollouts)}}
+    res = resolve(config["preset"], over)
+    variants = {}
+    for row in config["members"]:
+        variants.setdefault(row["variant"], row["overrides"])
+    rows, hp, lp = members_of(res, variants)
+    tr = trainer or Trainer(res, len(rows))
+    keys = _member_keys(res.run.seed, rows)
+    like = {"state": jax.eval_shape(tr.init, _fold(keys, 0x5EED), hp, lp)}
+    restored = CheckpointManager(p / "checkpoints", keep=None).restore(step, like=like)
+    params = restored.tree["state"].learner.params
+    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
+    r = tr.evaluate(ev_keys, params, hp)
+    succ, feas = np.asarray(r.success), np.asarray(r.feasible)
+    out = {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
+           "seed": seed, "members": []}
+    for i, row in enumerate(rows):
+        n = feas[i].sum(1)
+        rate = (succ[i] & feas[i]).sum(1) / np.maximum(n, 1)
+        out["members"].append({**row, "mean_success": float(rate.mean()),
+                               "success": {NAMES[t]: float(rate[t]) for t in range(8)}})
+    return out

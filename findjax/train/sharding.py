@@ -49,12 +49,10 @@ contiguous block of workspaces and the all-gather / all-reduce above run across 
 read only its own devices' shards: read metrics with ``to_host`` (``multihost_utils.process_allgather`` where
 needed), write checkpoints per process (addressable shards) or gather on process 0. Not tested across hosts here.
 
-Known limit, in ``findjax/train/fused.py`` (not changed here): the learner runs under ``lax.cond(ready, ...)``
-with ``ready = online.size >= min_online`` of the *device's own* replay slice. All slices fill at the same rate
-(each device inserts one row per workspace and step), except where a device refuses a non-finite row or has a
-workspace without a feasible task: then one device could start updating a step earlier than another and the
-collectives inside the update would not match (a hang). The fix is one line in fused.py's ``env_step``: with an
-``axis_name``, ``ready = (lax.pmin(online.size, axis_name) >= cfg.min_online) & ...``.
+The learner runs under ``lax.cond(ready, ...)``; with an ``axis_name`` fused.py takes ``ready`` from the smallest
+replay slice over the mesh (``lax.pmin``), so every device starts updating on the same step even when one slice
+fell behind (a refused non-finite row, a workspace without a feasible task) and the update's collectives match.
+The shard_maps still run with ``check_vma=False``: the predicate is equal on every device but not typed as such.
 """
 from __future__ import annotations
 

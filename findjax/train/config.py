@@ -1,0 +1,313 @@
+"""A training run's configuration: presets, overrides by name, and validation that stops at start.
+
+A run is four parts, each validated here before anything compiles:
+
+- ``run``     :class:`RunConfig`: host-loop settings (chunks, seeds, evaluation and checkpoint intervals);
+- ``train``   :class:`findjax.train.fused.TrainConfig`: shapes and loop lengths (one compiled program per value),
+              with its nested ``learner`` (:class:`LearnerConfig`), ``imperfection``, ``layout`` and ``sim``;
+- ``hparams`` :class:`findjax.rl.config.Hparams`: traced learner values (sweepable under ``vmap``);
+- ``loop``    :class:`findjax.agent.loop.LoopParams`: traced loop values (curriculum eps and on/off, noise rates).
+
+Overrides are ``section.field=value`` strings (``train.learner.utd=4``, ``hparams.gate_on=0``, ``loop.eps=0.1``,
+``run.eval_every=2000``) or the same as a nested dict (a JSON config file). An unknown key, a value of the wrong
+type or an impossible value (``train.window=0``, ``loop.eps=1.5``) raises :class:`ConfigError` naming the field.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, Mapping, NamedTuple
+
+import jax.numpy as jnp
+
+from findjax.agent.loop import LoopParams
+from findjax.rl.config import Hparams, LearnerConfig, default_hparams, ee_pose_space
+from findjax.sim.workspace import SimConfig
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type or impossible; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Host-loop settings of ``findjax train``.
+
+    Units: an "online step" is one transition of one workspace (the paper's unit on one robot), so one vectorised
+    step of ``W`` workspaces adds ``W`` online steps.
+    """
+
+    chunks: int = 6               # jitted chunks to run (each ``train.chunk_steps`` vectorised steps)
+    seeds: int = 1                # independent seeds, vmapped in one program
+    seed: int = 0                 # seed of the first; seed i uses fold_in(PRNGKey(seed), i)
+    eval_every: int = 0           # online steps between independent evaluations (0: only at start and end)
+    eval_rollouts: int = 4        # evaluation episodes per task (the paper: 20); exact oracle judge; 0: no evaluation
+    init_curriculum_from_eval: bool = True  # the curriculum's histories start from the first evaluation's outcomes
+    checkpoint_every: int = 1     # chunks between checkpoints (0: only at the end)
+    keep_checkpoints: int = 2
+
+    def __post_init__(self):
+        for name in ("chunks", "seeds", "keep_checkpoints"):
+            _need(getattr(self, name) >= 1, f"run.{name}", "must be >= 1", getattr(self, name))
+        for name in ("seed", "eval_every", "eval_rollouts", "checkpoint_every"):
+            _need(getattr(self, name) >= 0, f"run.{name}", "must be >= 0", getattr(self, name))
+
+
+def _need(cond: bool, field: str, what: str, value: Any):
+    if not cond:
+        raise ConfigError(f"{field}: {what}, got {value!r}")
+
+
+PRESETS: dict[str, dict] = {
+    # finishes on a laptop CPU in minutes (most of it compiling)
+    "cpu": {
+        "run": dict(chunks=6, eval_every=800, eval_rollouts=2),
+        "train": dict(num_workspaces=4, chunk_steps=50, min_online=64, online_capacity=20_000,
+                      learner=dict(hidden=(64, 64), batch_size=64, utd=2, actor_every=2)),
+    },
+    # one GPU: thousands of workspaces, the paper's learner sizes; 24 evaluation points over the run, 150 rollouts
+    # per task (a seed's 8-task mean then has a standard error of about 1.3 points at p ~ 0.6)
+    "gpu": {
+        "run": dict(chunks=48, eval_every=409_600, eval_rollouts=150, checkpoint_every=8),
+        "train": dict(num_workspaces=2048, chunk_steps=100, min_online=4096, online_capacity=1_000_000,
+                      learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20)),
+    },
+}
+
+
+class Resolved(NamedTuple):
+    run: RunConfig
+    train: Any  # TrainConfig (imported lazily: fused imports the simulator)
+    hparams: Hparams
+    loop: LoopParams
+    overrides: dict  # the nested overrides applied on top of the preset
+    preset: str
+
+
+def parse_overrides(items) -> dict:
+    """``["train.learner.utd=4", "loop.eps=0.1"]`` -> nested dict; values parsed as JSON where they parse."""
+    out: dict = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected section.field=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) < 2 or not all(parts):
+            raise ConfigError(f"override {item!r}: the key must name a section and a field, e.g. loop.eps")
+        try:
+            val = json.loads(raw)
+        except json.JSONDecodeError:
+            val = raw
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ConfigError(f"override {item!r}: {p} is set both as a value and as a section")
+        d[parts[-1]] = val
+    return out
+
+
+def merge(base: Mapping, over: Mapping) -> dict:
+    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in base.items()}
+    for k, v in over.items():
+        out[k] = merge(out.get(k, {}) or {}, v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
+
+
+def _coerce(field: str, value: Any, default: Any) -> Any:
+    """``value`` as the type of ``default`` (JSON gives lists for tuples, ints for floats), or a ConfigError."""
+    if isinstance(default, bool):
+        if isinstance(value, bool) or value in (0, 1):
+            return bool(value)
+        raise ConfigError(f"{field}: a bool expected, got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{field}: an integer expected, got {value!r}")
+        return value
+    if isinstance(default, float) or default is None and isinstance(value, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{field}: a number expected, got {value!r}")
+        return float(value)
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{field}: a list expected, got {value!r}")
+        if default and len(value) != len(default) and not field.endswith("hidden"):
+            raise ConfigError(f"{field}: {len(default)} values expected, got {len(value)}")
+        inner = default[0] if default else value[0] if value else 0
+        return tuple(_coerce(f"{field}[{i}]", v, inner) for i, v in enumerate(value))
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{field}: a string expected, got {value!r}")
+        return value
+    return value
+
+
+def _build_dataclass(cls, field: str, values: Mapping, nested: Mapping[str, Any] | None = None):
+    """``cls(**values)`` with names and types checked against its fields; ``nested`` builds sub-dataclasses."""
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{field}: a section (mapping) expected, got {values!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(f"{field}: unknown field(s) {', '.join(f'{field}.{u}' for u in unknown)}; "
+                          f"known: {sorted(fields)}")
+    kw = {}
+    for name, v in values.items():
+        if nested and name in nested:
+            kw[name] = nested[name](f"{field}.{name}", v)
+            continue
+        f = fields[name]
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        kw[name] = _coerce(f"{field}.{name}", v, default)
+    try:
+        return cls(**kw)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{field}: {e}") from None
+
+
+def _check_hparams(hp: Mapping) -> None:
+    pos = ("critic_lr", "actor_lr", "temp_lr", "init_temperature")
+    for k in pos:
+        if k in hp:
+            _need(math.isfinite(hp[k]) and hp[k] > 0, f"hparams.{k}", "must be finite and > 0", hp[k])
+    checks = {
+        "gamma": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
+        "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+        "residual_scale": (lambda v: 0 <= v <= 1 and math.isfinite(v), "must be in [0, 1]"),
+        "gate_on": (lambda v: v in (0.0, 1.0), "must be 0 or 1"),
+        "offline_fraction": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+        "critic_weight_decay": (lambda v: v >= 0, "must be >= 0"),
+        "actor_weight_decay": (lambda v: v >= 0, "must be >= 0"),
+        "max_grad_norm": (lambda v: v > 0, "must be > 0 (inf: no clipping)"),
+        "gate_delta": (lambda v: math.isfinite(v), "must be finite"),
+        "target_entropy": (lambda v: math.isfinite(v), "must be finite"),
+    }
+    for k, (ok, what) in checks.items():
+        if k in hp:
+            _need(ok(hp[k]), f"hparams.{k}", what, hp[k])
+
+
+def _check_loop(lp: Mapping) -> None:
+    if "eps" in lp:
+        _need(0 < lp["eps"] <= 1, "loop.eps", "must be in (0, 1]", lp["eps"])
+    for k in ("judge_fp", "judge_fn", "feas_ff", "feas_fi"):
+        if k in lp:
+            _need(0 <= lp[k] <= 1, f"loop.{k}", "a rate in [0, 1]", lp[k])
+
+
+def _numbers(section: str, values: Mapping, known: tuple[str, ...], bools: tuple[str, ...] = ()) -> dict:
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{section}: a section (mapping) expected, got {values!r}")
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"{section}: unknown field(s) {', '.join(f'{section}.{u}' for u in unknown)}; "
+                          f"known: {sorted(known)}")
+    out = {}
+    for k, v in values.items():
+        if k in bools:
+            out[k] = float(_coerce(f"{section}.{k}", v, True))
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{section}.{k}: a number expected, got {v!r}")
+        else:
+            out[k] = float(v)
+    return out
+
+
+def resolve(preset: str = "cpu", overrides: Mapping | None = None) -> Resolved:
+    """Preset + overrides -> validated (RunConfig, TrainConfig, Hparams, LoopParams). Raises ConfigError."""
+    from findjax.policy.base import Imperfection
+    from findjax.sim.layouts import LayoutConfig
+    from findjax.train.fused import TrainConfig
+
+    if preset not in PRESETS:
+        raise ConfigError(f"preset: one of {sorted(PRESETS)}, got {preset!r}")
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - {"run", "train", "hparams", "loop"})
+    if unknown:
+        raise ConfigError(f"unknown section(s) {unknown}; known: run, train, hparams, loop")
+    cfg = merge(PRESETS[preset], overrides)
+
+    run = _build_dataclass(RunConfig, "run", cfg.get("run", {}))
+
+    sim_default = SimConfig()
+    space = ee_pose_space(pos_low=sim_default.ee_low, pos_high=sim_default.ee_high)
+
+    def learner(field, v):
+        if isinstance(v, Mapping) and "action_space" in v:
+            raise ConfigError(f"{field}.action_space: set by the simulator's workspace box, not configurable here")
+        return _learner(field, v, space)
+
+    def sub(cls):
+        return lambda field, v: _build_dataclass(cls, field, v)
+
+    train = _build_dataclass(TrainConfig, "train", cfg.get("train", {}),
+                             {"learner": learner, "sim": sub(SimConfig), "layout": sub(LayoutConfig),
+                              "imperfection": _imperfection(Imperfection)})
+
+    hp_over = _numbers("hparams", cfg.get("hparams", {}), Hparams._fields)
+    _check_hparams(hp_over)
+    hp = default_hparams(train.learner, **hp_over)
+    lp_over = _numbers("loop", cfg.get("loop", {}), LoopParams._fields, bools=("use_curriculum",))
+    _check_loop(lp_over)
+    lp = LoopParams(**{k: (jnp.bool_(v > 0.5) if k == "use_curriculum" else jnp.float32(v))
+                       for k, v in lp_over.items()})
+    return Resolved(run, train, hp, lp, overrides, preset)
+
+
+def _learner(field: str, v: Mapping, space) -> LearnerConfig:
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{field}: a section (mapping) expected, got {v!r}")
+    fields = {f.name: f for f in dataclasses.fields(LearnerConfig)}
+    unknown = sorted(set(v) - set(fields))
+    if unknown:
+        raise ConfigError(f"{field}: unknown field(s) {', '.join(f'{field}.{u}' for u in unknown)}; "
+                          f"known: {sorted(set(fields) - {'action_space'})}")
+    kw = {"action_space": space}
+    for name, val in v.items():
+        f = fields[name]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        kw[name] = _coerce(f"{field}.{name}", val, default)
+    try:
+        return LearnerConfig(**kw)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{field}: {e}") from None
+
+
+def _imperfection(cls):
+    def build(field, v):
+        if not isinstance(v, Mapping):
+            raise ConfigError(f"{field}: a section (mapping) expected, got {v!r}")
+        unknown = sorted(set(v) - set(cls._fields))
+        if unknown:
+            raise ConfigError(f"{field}: unknown field(s) {unknown}; known: {list(cls._fields)}")
+        d = cls()._asdict()
+        kw = {k: _coerce(f"{field}.{k}", val, d[k]) for k, val in v.items()}
+        for k in ("bias_m", "jitter_m", "early_release"):
+            if k in kw and any(x < 0 for x in kw[k]):
+                raise ConfigError(f"{field}.{k}: values must be >= 0, got {kw[k]}")
+        if "early_release" in kw and any(x > 1 for x in kw["early_release"]):
+            raise ConfigError(f"{field}.early_release: probabilities must be <= 1, got {kw['early_release']}")
+        return cls(**kw)
+
+    return build
+
+
+def to_jsonable(x):
+    if dataclasses.is_dataclass(x):
+        return {k: to_jsonable(v) for k, v in dataclasses.asdict(x).items()}
+    if isinstance(x, Mapping):
+        return {k: to_jsonable(v) for k, v in x.items()}
+    if hasattr(x, "_asdict"):
+        return {k: to_jsonable(v) for k, v in x._asdict().items()}
+    if isinstance(x, (tuple, list)):
+        return [to_jsonable(v) for v in x]
+    if hasattr(x, "shape") and hasattr(x, "tolist"):
+        v = x.tolist()
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+    if isinstance(x, float) and not math.isfinite(x):
+        return repr(x)
+    return x if isinstance(x, (int, float, str, bool, type(None))) else repr(x)

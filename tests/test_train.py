@@ -1,0 +1,182 @@
+"""A tiny training run end to end on CPU, config errors, and exact resume after SIGKILL."""
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from findjax.train.config import ConfigError, parse_overrides, resolve
+
+# small enough to compile once and run in seconds: 4 workspaces, chunks of 50 steps, a tiny learner
+TINY = [
+    "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=800", "run.checkpoint_every=1",
+    "train.num_workspaces=4", "train.chunk_steps=100", "train.min_online=64",
+    "train.learner.hidden=[32,32]", "train.learner.batch_size=32", "train.learner.utd=2",
+    "train.learner.actor_every=2",
+]
+
+
+# the resume test runs two more processes: without the independent evaluation, they trace only the chunk
+NO_EVAL = TINY + ["run.eval_rollouts=0", "run.eval_every=0"]
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    from findjax.train import run
+
+    return run.Trainer(run.resolve_run("cpu", TINY), 1)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, trainer):
+    from findjax.train import run
+
+    out = tmp_path_factory.mktemp("train") / "ref"
+    summary = run.run("cpu", TINY, out=str(out), quiet=True, trainer=trainer)
+    return out, summary
+
+
+def _records(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def test_tiny_training_end_to_end(reference):
+    out, summary = reference
+    assert {p.name for p in out.iterdir()} >= {"config.json", "metrics.jsonl", "evals.jsonl", "summary.json",
+                                                "checkpoints"}
+    recs = _records(out / "metrics.jsonl")
+    assert [r["chunk"] for r in recs] == [0, 1, 2]
+    assert [r["online_steps"] for r in recs] == [400, 800, 1200]  # 4 workspaces x 100 steps per chunk
+    last = recs[-1]
+    assert last["critic_updates"] > 0, "the learner never updated"
+    assert last["online_replay"] > 64 and last["refused_transitions"] == 0
+    assert last["episodes"] > 0
+    losses = [v for r in recs for k, v in r.items() if k.startswith("learner/")]
+    assert losses and np.all(np.isfinite(losses))
+    # evaluations: at the start (the base policy), when 800 online steps are crossed, and at the end
+    evals = _records(out / "evals.jsonl")
+    assert [e["online_steps"] for e in evals] == [0, 800, 1200]
+    for e in evals:
+        rates = {k.split("/")[1]: v for k, v in e.items() if k.startswith("success/")}
+        counts = {k.split("/")[1]: v for k, v in e.items() if k.startswith("episodes/")}
+        assert len(rates) == 8 and set(rates) == set(counts) and all(0 <= v <= 1 for v in rates.values())
+        assert e["mean_success"] == pytest.approx(np.mean(list(rates.values())))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["train"]["num_workspaces"] == 4 and cfg["run"]["chunks"] == 3
+    assert cfg["conventions"]["critic_updates_per_transition"] == pytest.approx(2 / 4)
+    st = summary["state"]
+    assert int(st.env_steps[0]) == 300
+
+
+def test_config_errors_name_the_field():
+    cases = {
+        "train.window=0": "train",
+        "loop.eps=0": "loop.eps",
+        "loop.eps=1.5": "loop.eps",
+        "train.learner.nosuch=1": "train.learner.nosuch",
+        "hparams.gamma=1.0": "hparams.gamma",
+        "train.num_workspaces=2.5": "train.num_workspaces",
+        "run.eval_rollouts=-1": "run.eval_rollouts",
+        "train.sim.matmul_precision=\"fast\"": "matmul_precision",
+    }
+    for item, field in cases.items():
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            resolve("cpu", parse_overrides([item]))
+    with pytest.raises(ConfigError, match="preset"):
+        resolve("tpu")
+    with pytest.raises(ConfigError, match="section"):
+        parse_overrides(["eps=0.1"])
+
+
+def test_existing_run_folder_is_not_overwritten(reference):
+    from findjax.train import run
+
+    out, _ = reference
+    with pytest.raises(ConfigError, match="already holds a run"):
+        run.run("cpu", TINY, out=str(out), quiet=True)
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
+    import copy
+
+    from findjax.io.checkpoint import load_checkpoint
+    from findjax.train import run
+
+    # the uninterrupted reference, in this process; without evaluation the module's chunk program is the same
+    no_eval = copy.copy(trainer)
+    no_eval.evaluate = None
+    ref_out = tmp_path / "ref"
+    ref_summary = run.run("cpu", NO_EVAL, out=str(ref_out), quiet=True, trainer=no_eval)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "findjax.cli", "train", "--out", str(out)] + \
+        [a for kv in NO_EVAL for a in ("--set", kv)]
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ckpt1 = out / "checkpoints" / "ckpt_0000000001.npz"
+    t0 = time.time()
+    while not ckpt1.exists():
+        assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
+        assert time.time() - t0 < 600, "no first checkpoint within 10 minutes"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # in chunk 2 or while its checkpoint is written
+    proc.wait()
+    assert not (out / "checkpoints" / "ckpt_0000000003.npz").exists()
+
+    r = subprocess.run(cmd + ["--resume"], env=_env(), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+
+    like = {"state": ref_summary["state"]}
+    a, meta_a = load_checkpoint(ref_out / "checkpoints" / "ckpt_0000000003.npz", like=like)
+    b, meta_b = load_checkpoint(out / "checkpoints" / "ckpt_0000000003.npz", like=like)
+    import jax
+
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert meta_a["windows"] == meta_b["windows"]
+
+    def strip(rs):
+        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "env_steps_per_s", "eval_s")}
+                for r in rs]
+
+    assert strip(_records(out / "metrics.jsonl")) == strip(_records(ref_out / "metrics.jsonl"))
+
+
+def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):
+    from findjax.agent.stats import stats_from_run
+    from findjax.train import run
+
+    out, summary = reference
+    # the last checkpoint evaluates on fresh keys
+    ev = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0)
+    assert ev["checkpoint_chunk"] == 3 and len(ev["members"]) == 1
+    assert 0.0 <= ev["members"][0]["mean_success"] <= 1.0
+    # Table 1 from the run's episode records agrees with the run's own counters
+    st = stats_from_run(str(out))
+    last = _records(out / "metrics.jsonl")[-1]
+    assert st.episodes == last["episodes"]
+    assert st.interventions == sum(v for k, v in last.items() if k.startswith("interventions/"))
+    # the analysis notebook runs on the run folder and draws the figures
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(str(pathlib.Path(__file__).parent.parent / "notebooks" / "analysis.ipynb"), as_version=4)
+    os.environ["FINDJAX_RUN"] = str(out)
+    try:
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    finally:
+        os.environ.pop("FINDJAX_RUN", None)
+    for name in ("learning_curves.png", "task_sampling.png", "per_task.png"):
+        assert (out / "figures" / name).stat().st_size > 1000
