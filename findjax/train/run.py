@@ -15,8 +15,9 @@ One run folder holds everything a run produces:
 
 Members: every variant (a named set of traced values: hparams and loop params) times every seed runs in ONE vmapped
 program, so a 3-variant x 5-seed study is one compiled chunk. Seed i of every variant uses the same key
-(``fold_in(PRNGKey(run.seed), i)``): variants are compared on paired seeds. The chunk key of chunk c is
-``fold_in(seed key, c)``, so a resumed run (``resume=True``) continues bit-identically on the same machine.
+(``fold_in(PRNGKey(run.seed), i)``): variants are compared on paired seeds. Chunk c's key is
+``fold_in(fold_in(seed key, 1), c)`` (init: stream 0, evaluations: stream 2), so a resumed run
+(``resume=True``) continues bit-identically on the same machine.
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ from findjax.tasks import NAMES
 from findjax.train.config import ConfigError, Resolved, parse_overrides, resolve, to_jsonable
 from findjax.train.fused import make_train
 
-EVAL_SALT = 1_000_003  # eval keys: fold_in(fold_in(seed key, EVAL_SALT), eval index), apart from the chunk keys
+# key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
+INIT_STREAM, CHUNK_STREAM, EVAL_STREAM = 0, 1, 2
 
 
 def _stack(trees):
@@ -199,8 +201,9 @@ def run(
         "members": "variants x seeds, vmapped in one program; metrics and evals are per member",
     }
     dev = jax.devices()[0]
-    config = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "preset": preset, "overrides": to_jsonable(res.overrides), "run": to_jsonable(rc),
-              "train": to_jsonable(cfg), "members": rows,
+    config = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "preset": preset,
+              "overrides": to_jsonable(res.overrides), "run": to_jsonable(rc), "train": to_jsonable(cfg),
+              "members": rows,
               "hparams": [{k: float(v[i]) for k, v in hp._asdict().items()} for i in range(S)],
               "loop_params": [{k: float(v[i]) for k, v in lp._asdict().items()} for i in range(S)],
               "conventions": conventions}
@@ -210,7 +213,8 @@ def run(
         if not cfg_path.exists():
             raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
         old = json.loads(cfg_path.read_text())
-        diff = sorted(k for k in config if k != "device" and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
+        diff = sorted(k for k in config if k != "device"
+                      and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
         if diff:
             raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
     elif latest is not None or (outdir / "metrics.jsonl").exists():
@@ -221,17 +225,19 @@ def run(
 
     tr = trainer or Trainer(res, S)
     keys = _member_keys(rc.seed, rows)
-    eval_keys = _fold(keys, EVAL_SALT)
+    chunk_keys, eval_keys = _fold(keys, CHUNK_STREAM), _fold(keys, EVAL_STREAM)
     t_start = time.perf_counter()
 
-    state = tr.init(_fold(keys, 0x5EED), hp, lp)
+    state = tr.init(_fold(keys, INIT_STREAM), hp, lp)
     start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
     if resume and latest is not None:
         restored = ckpts.restore(latest, like={"state": state})
         state = restored.tree["state"]
         start_chunk, windows, evals_done = restored.meta["chunk"], restored.meta["windows"], restored.meta["evals"]
-    metrics_log = MetricLogger(outdir / "metrics.jsonl", resume_step=start_chunk * W * cfg.chunk_steps if resume else None)
-    evals_log = MetricLogger(outdir / "evals.jsonl", resume_step=start_chunk * W * cfg.chunk_steps if resume else None)
+    # resuming: drop what a killed process logged after its last checkpoint (everything, if it wrote none)
+    resume_step = None if not resume else (start_chunk * W * cfg.chunk_steps if latest is not None else -1)
+    metrics_log = MetricLogger(outdir / "metrics.jsonl", resume_step=resume_step)
+    evals_log = MetricLogger(outdir / "evals.jsonl", resume_step=resume_step)
 
     def do_eval(st, index: int, online: int):
         if tr.evaluate is None:
@@ -266,7 +272,7 @@ def run(
     rec_last, done_here = [], 0
     for c in range(start_chunk, rc.chunks):
         tc = time.perf_counter()
-        state, m = tr.chunk(state, _fold(keys, c + 1), hp, lp)
+        state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
         m = jax.device_get(m)
         dt = time.perf_counter() - tc
         online = (c + 1) * W * cfg.chunk_steps
@@ -338,7 +344,7 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     rows, hp, lp = members_of(res, variants)
     tr = trainer or Trainer(res, len(rows))
     keys = _member_keys(res.run.seed, rows)
-    like = {"state": jax.eval_shape(tr.init, _fold(keys, 0x5EED), hp, lp)}
+    like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp)}
     restored = CheckpointManager(p / "checkpoints", keep=None).restore(step, like=like)
     params = restored.tree["state"].learner.params
     ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
