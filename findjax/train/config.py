@@ -143,16 +143,19 @@ def _coerce(field: str, value: Any, default: Any) -> Any:
     return value
 
 
-def _build_dataclass(cls, field: str, values: Mapping, nested: Mapping[str, Any] | None = None):
-    """``cls(**values)`` with names and types checked against its fields; ``nested`` builds sub-dataclasses."""
+def _build_dataclass(cls, field: str, values: Mapping, nested: Mapping[str, Any] | None = None,
+                     fixed: Mapping[str, Any] | None = None):
+    """``cls(**values)`` with names and types checked against its fields; ``nested`` builds sub-dataclasses;
+    ``fixed`` fields are set by findjax, not configurable."""
     if not isinstance(values, Mapping):
         raise ConfigError(f"{field}: a section (mapping) expected, got {values!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fixed = dict(fixed or {})
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in fixed}
     unknown = sorted(set(values) - set(fields))
     if unknown:
         raise ConfigError(f"{field}: unknown field(s) {', '.join(f'{field}.{u}' for u in unknown)}; "
                           f"known: {sorted(fields)}")
-    kw = {}
+    kw = dict(fixed)
     for name, v in values.items():
         if nested and name in nested:
             kw[name] = nested[name](f"{field}.{name}", v)
@@ -239,7 +242,7 @@ def resolve(preset: str = "cpu", overrides: Mapping | None = None) -> Resolved:
     def learner(field, v):
         if isinstance(v, Mapping) and "action_space" in v:
             raise ConfigError(f"{field}.action_space: set by the simulator's workspace box, not configurable here")
-        return _learner(field, v, space)
+        return _build_dataclass(LearnerConfig, field, v, fixed={"action_space": space})
 
     def sub(cls):
         return lambda field, v: _build_dataclass(cls, field, v)
@@ -256,25 +259,6 @@ def resolve(preset: str = "cpu", overrides: Mapping | None = None) -> Resolved:
     lp = LoopParams(**{k: (jnp.bool_(v > 0.5) if k == "use_curriculum" else jnp.float32(v))
                        for k, v in lp_over.items()})
     return Resolved(run, train, hp, lp, overrides, preset)
-
-
-def _learner(field: str, v: Mapping, space) -> LearnerConfig:
-    if not isinstance(v, Mapping):
-        raise ConfigError(f"{field}: a section (mapping) expected, got {v!r}")
-    fields = {f.name: f for f in dataclasses.fields(LearnerConfig)}
-    unknown = sorted(set(v) - set(fields))
-    if unknown:
-        raise ConfigError(f"{field}: unknown field(s) {', '.join(f'{field}.{u}' for u in unknown)}; "
-                          f"known: {sorted(set(fields) - {'action_space'})}")
-    kw = {"action_space": space}
-    for name, val in v.items():
-        f = fields[name]
-        default = f.default if f.default is not dataclasses.MISSING else None
-        kw[name] = _coerce(f"{field}.{name}", val, default)
-    try:
-        return LearnerConfig(**kw)
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"{field}: {e}") from None
 
 
 def _imperfection(cls):
