@@ -20,16 +20,17 @@ from findjax.sim.layouts import ARRANGEMENTS, LayoutConfig, sample_layout
 from findjax.sim.workspace import Workspace
 
 
-def _only(name):
-    return tuple(1.0 if a == name else 0.0 for a in ARRANGEMENTS)
+def _mix(**weights):
+    return tuple(float(weights.get(a, 0.0)) for a in ARRANGEMENTS)
 
 
-# fresh layouts in which each task is feasible (the other objects still vary)
+# fresh layouts in which each task is feasible (the other objects still vary); the cube tasks include the scenes
+# the loop reaches where the other cube is already in the bowl (a second cube goes in beside it) or both are
 TASK_LAYOUTS = (
-    LayoutConfig(cubes=_only("both_table"), mug_on_tree=0.5),
-    LayoutConfig(cubes=_only("a_bowl"), mug_on_tree=0.5),
-    LayoutConfig(cubes=_only("both_table"), mug_on_tree=0.5),
-    LayoutConfig(cubes=_only("a_on_b"), mug_on_tree=0.5),
+    LayoutConfig(cubes=_mix(both_table=0.5, a_bowl=0.25, b_bowl=0.25), mug_on_tree=0.5),
+    LayoutConfig(cubes=_mix(a_bowl=0.5, b_bowl=0.25, both_bowl=0.25), mug_on_tree=0.5),
+    LayoutConfig(cubes=_mix(both_table=1.0), mug_on_tree=0.5),
+    LayoutConfig(cubes=_mix(a_on_b=0.5, b_on_a=0.5), mug_on_tree=0.5),
     LayoutConfig(drawer_closed=0.7, drawer_open=0.0, mug_on_tree=0.5),
     LayoutConfig(drawer_closed=0.0, drawer_open=0.7, mug_on_tree=0.5),
     LayoutConfig(mug_on_tree=0.0),
@@ -89,10 +90,16 @@ def make_evaluator(ws: Workspace, policy_reset: Callable, policy_act: Callable, 
     return evaluate
 
 
-def success_rates(res: EvalResult):
-    """Per-task success over feasible episodes [8] and their mean (numpy)."""
+def task_rates(success, feasible):
+    """Per-task success over feasible episodes and the feasible counts (numpy), for arrays [..., 8, E]."""
     import numpy as np
 
-    s, f = np.asarray(res.success), np.asarray(res.feasible)
-    rate = (s & f).sum(1) / np.maximum(f.sum(1), 1)
+    s, f = np.asarray(success), np.asarray(feasible)
+    n = f.sum(-1)
+    return (s & f).sum(-1) / np.maximum(n, 1), n
+
+
+def success_rates(res: EvalResult):
+    """Per-task success over feasible episodes [8] and their mean (numpy)."""
+    rate, _ = task_rates(res.success, res.feasible)
     return rate, float(rate.mean())

@@ -14,8 +14,12 @@ correct:
 - noise: Gaussian noise of std ``noise_m`` on every commanded position.
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
-Measured (H100, 1024 fresh layouts per task, experiments/RESULTS.md): the defaults give a 63.0 % mean, above the
-paper's ~55 %, with the drawer pair near 99 % and stack / unhang at 23 % / 13 %: not yet calibrated to 50-60 %.
+Measured (H100, 1024 fresh layouts per task, experiments/RESULTS.md) with the expert before its stack / hang
+fixes and the earlier drawer defaults (6 / 4 mm offsets, no early release): a 63.0 % mean, above the paper's
+~55 %, with the drawer pair near 99 % and stack / unhang at 23 % / 13 %. The drawer pair now has larger offsets and
+an early release (opening the hand before the pull ends); these defaults and the fixed expert have **not been
+measured yet**: ``SCALES=0.5,0.75,1,1.5,2 bash benchmarks/gpu.sh calibrate`` is the sweep (one compiled program,
+the scale traced) from which per-task scales are to be chosen.
 """
 from __future__ import annotations
 
@@ -27,9 +31,9 @@ import jax.numpy as jnp
 from findjax.policy import scripted as S
 
 # task order: into_bowl, out_of_bowl, stack, unstack, open, close, hang, unhang
-DEFAULT_BIAS = (0.012, 0.010, 0.016, 0.010, 0.006, 0.004, 0.010, 0.008)
-DEFAULT_JITTER = (0.010, 0.008, 0.010, 0.008, 0.006, 0.004, 0.008, 0.008)
-DEFAULT_EARLY = (0.25, 0.2, 0.35, 0.2, 0.0, 0.0, 0.3, 0.2)
+DEFAULT_BIAS = (0.012, 0.010, 0.016, 0.010, 0.010, 0.008, 0.010, 0.008)
+DEFAULT_JITTER = (0.010, 0.008, 0.010, 0.008, 0.008, 0.006, 0.008, 0.008)
+DEFAULT_EARLY = (0.25, 0.2, 0.35, 0.2, 0.3, 0.2, 0.3, 0.2)
 
 
 class Imperfection(NamedTuple):
@@ -58,6 +62,23 @@ def _bias_dirs(seed: int) -> jax.Array:
     return jnp.stack([jnp.cos(ang), jnp.sin(ang), jnp.zeros_like(ang)], -1)
 
 
+def release_early(wps, n, dz):
+    """A plan with a premature release: the last lowering before the hand lets go (the last closed waypoint before
+    the first open one after a grasp) becomes an open command ``dz`` higher. A loosened-grip step (``S.RELAX``)
+    between them is replaced as well, or the hand would close again on the object it dropped. Plans without a
+    release are returned unchanged."""
+    wps = jnp.asarray(wps)
+    g = wps[:, 7]
+    k = jnp.arange(S.K)
+    held = g >= 0.5  # closed or loosened: the object is still in the hand
+    release = ~held & jnp.roll(held, 1) & (k > 2) & (k < n)
+    first = jnp.argmax(release)
+    lower = jnp.max(jnp.where((g == S.CLOSED) & (k < first), k, 0))
+    w_low = wps[lower].at[2].add(dz).at[7].set(S.OPEN)
+    early = jnp.any(release) & (k >= lower) & (k < first)
+    return jnp.where(early[:, None], w_low, wps)
+
+
 def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S.ExpertConfig()):
     """Returns (reset(key, task, z) -> BaseState, act(state, z, key) -> (action [8], state)), per workspace."""
     bias = jnp.asarray(imp.bias_m, jnp.float32)[:, None] * _bias_dirs(imp.seed)
@@ -74,14 +95,7 @@ def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S
         ex = st.expert
         wps, hold, tol, n = S.plan(cfg, ex.task, ex.obj, ex.place_xy, z)
         wps = wps.at[:, :3].add(st.offset)
-        # premature release: the last lowering before an open command opens early, early_dz higher
-        g = wps[:, 7]
-        release = (g == S.OPEN) & (jnp.roll(g, 1) == S.CLOSED) & (jnp.arange(S.K) > 2) & (jnp.arange(S.K) < n)
-        first = jnp.argmax(release)
-        has = jnp.any(release) & st.early
-        lower = first - 1
-        w_low = wps[lower].at[2].add(imp.early_dz).at[7].set(S.OPEN)
-        wps = jnp.where(has, wps.at[lower].set(w_low), wps)
+        wps = jnp.where(st.early, release_early(wps, n, imp.early_dz), wps)
         action, ex = S.follow(cfg, ex, wps, hold, tol, n, z)
         noise = imp.noise_m * jax.random.normal(key, (3,))
         action = action.at[:3].add(noise)

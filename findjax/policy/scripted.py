@@ -23,12 +23,17 @@ import jax.numpy as jnp
 from findjax.agent import feasibility as F
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
+from findjax.sim.layouts import BOWL_CENTER as BOWL, BOWL_SLOT
 from findjax.sim.workspace import DOWN_QUAT
 
 K = 12  # waypoints per plan (padded)
 OPEN, CLOSED = 0.0, 1.0
+# a loosened grip before letting go of a cube (finger target 16 mm: the 5 cm cube is still held, with ~40 % of the
+# closed grip's force), a softer release than opening from the full squeeze (its own effect was not isolated: it
+# came with the stack fixes in experiments/RESULTS.md)
+RELAX = 0.6
 
-BOWL = (0.45, -0.22)
+BOWL_MAX_X = 0.045  # a cube's centre at most this far off the bowl's centre along x (the rim at 75 mm)
 HANDLE_Y, HANDLE_Z, HANDLE_X0 = 0.27, 0.075, 0.475  # drawer handle centre when closed (x decreases as it opens)
 DRAWER_MAX = 0.15
 BRANCH_A = (0.63, -0.02, 0.22)  # branch axis (world): post end ...
@@ -50,6 +55,7 @@ UNHANG_GRASP_DY = 0.0086  # the mug's centre of mass lies this far towards the h
 UNHANG_HANG_QUAT = (0.85353, 0.51241, 0.05142, -0.07923)  # the settled hanging mug (layouts.HANG_QUAT)
 UNHANG_SLIDE_TILT = 0.15  # rad about world x: the mug's tilt while its loop passes the tip
 SERVO_TRUST = 0.02  # metres
+STACK_DZ = 0.057  # gripper site above the lower cube's centre at release (resting cube centres: 0.050)
 PLACE_SPOTS = ((0.38, 0.0), (0.46, 0.06), (0.38, 0.1), (0.5, -0.04), (0.44, -0.06))
 
 
@@ -57,6 +63,10 @@ class ExpertConfig(NamedTuple):
     max_wp_steps: int = 60  # a waypoint not reached in this many steps is given up (the plan moves on)
     carry_z: float = 0.16  # transport height of the gripper site
     grip_steps: int = 10  # steps to hold a close / open command (0.2 s)
+    relax_steps: int = 5  # steps to hold the loosened grip before a cube is let go
+    # steps held above the mug before descending onto it: the hand's turn to the grasp yaw (up to 90 deg at the
+    # IK's 0.12 rad per step) finishes there; descending while still turning drifts the fingers onto the rim
+    settle_steps: int = 12
 
 
 class ExpertState(NamedTuple):
@@ -96,23 +106,44 @@ def _pad(wps, hold, tol):
     return w, h, t, jnp.int32(n)
 
 
-def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, place_quat=None):
-    """Approach above, descend, close, lift, carry, lower, open, retreat."""
+def held_offset(z, held_pos):
+    """Horizontal offset of the gripper site from the held object's centre (world frame), as measured now, trusted
+    only within ``SERVO_TRUST`` (the nominal grasp has the site at the centre): placing the *object's* centre over a
+    target means sending the site to target + this offset, so a grasp that sits several millimetres off centre does
+    not put the object on its support's edge. Horizontal only: the vertical slip in the grasp (0-5 mm) fed back
+    through the arm's servo lag makes the held object bob; the place heights leave room for it instead."""
+    d = (z[L.EE_POS] - held_pos) * jnp.asarray([1.0, 1.0, 0.0], z.dtype)
+    return d * jnp.minimum(1.0, SERVO_TRUST / jnp.maximum(jnp.linalg.norm(d), 1e-9))
+
+
+def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, place_quat=None, offset=None):
+    """Approach above, descend, close, lift, carry, lower, open, retreat. ``place_pos`` is where the object's
+    centre goes. With ``offset`` (``held_offset``, measured from the object at ``grasp_pos``) the waypoints that
+    carry the object add it, and the opening and the retreat centre the hand over the object's centre instead: the
+    offset measured while the fingers open and slide feeds back into the target and walks the hand sideways, and a
+    finger then drags the released object off its support."""
     place_quat = grasp_quat if place_quat is None else place_quat
     up = lambda p, h: p.at[2].set(h)  # noqa: E731
     above = up(grasp_pos, grasp_pos[2] + 0.1)
+    site = place_pos if offset is None else place_pos + offset
+    let_go = site if offset is None else jnp.concatenate([grasp_pos[:2], site[2:]])
     wps = [
         _wp(above, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, CLOSED),
         _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, grasp_pos[2] + 0.06)), grasp_quat, CLOSED),
-        _wp(up(place_pos, jnp.maximum(cfg.carry_z, place_pos[2] + 0.06)), place_quat, CLOSED),
-        _wp(place_pos, place_quat, CLOSED),
-        _wp(place_pos, place_quat, OPEN),
-        _wp(up(place_pos, place_pos[2] + 0.1), place_quat, OPEN),
+        _wp(up(site, jnp.maximum(cfg.carry_z, place_pos[2] + 0.06)), place_quat, CLOSED),
+        # a guarded, slowing descent (3 cm and 1.2 cm above, each reached within 4 mm): lowered in one move at
+        # full speed, the held object hits its support and bounces in the grasp
+        _wp(site.at[2].add(0.03), place_quat, CLOSED),
+        _wp(site.at[2].add(0.012), place_quat, CLOSED),
+        _wp(site, place_quat, CLOSED),
+        _wp(site, place_quat, RELAX),
+        _wp(let_go, place_quat, OPEN),
+        _wp(up(let_go, place_pos[2] + 0.1), place_quat, OPEN),
     ]
-    hold = [0, 3, cfg.grip_steps, 0, 0, 3, cfg.grip_steps, 0]
-    tol = [0.01, 0.004, 1.0, 0.02, 0.015, 0.005, 1.0, 0.02]
+    hold = [0, 3, cfg.grip_steps, 0, 0, 2, 2, 3, cfg.relax_steps, cfg.grip_steps, 0]
+    tol = [0.01, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.005, 1.0, 1.0, 0.02]
     return wps, hold, tol
 
 
@@ -120,10 +151,13 @@ def _plan_into_bowl(cfg, z, obj, place_xy):
     pos, quat, other = _cube(z, obj)
     q = cube_grasp_quat(quat)
     bowl = jnp.asarray(BOWL, z.dtype)
-    # if the other cube is in the bowl, use the half of the bowl away from it
+    # two cubes fit side by side along world x (findjax.sim.layouts.BOWL_SLOT): a first cube goes to the -x slot,
+    # a second one 2 * BOWL_SLOT along x from the other cube (at most BOWL_MAX_X off centre); aimed at the centre, a
+    # second cube would land on a first one there
     other_in = jnp.all(jnp.abs(other[:2] - bowl) < 0.072)
-    side = jnp.where(other[1] > bowl[1], -1.0, 1.0)
-    target_xy = bowl + jnp.where(other_in, jnp.array([0.0, 0.037]) * side, 0.0)
+    away = jnp.where(other[0] > bowl[0], -1.0, 1.0)
+    x2 = jnp.clip(other[0] + away * 2 * BOWL_SLOT, bowl[0] - BOWL_MAX_X, bowl[0] + BOWL_MAX_X)
+    target_xy = jnp.where(other_in, jnp.stack([x2, bowl[1]]), bowl - jnp.asarray([BOWL_SLOT, 0.0], z.dtype))
     place = jnp.concatenate([target_xy, jnp.asarray([0.03], z.dtype)])
     return _pad(*_pick_and_place(cfg, pos, q, place))
 
@@ -139,8 +173,11 @@ def _plan_stack(cfg, z, obj, place_xy):
     pos, quat, other = _cube(z, obj)
     q = cube_grasp_quat(quat)
     other_q = jnp.where(obj == 0, z[L.CUBE_B_QUAT], z[L.CUBE_A_QUAT])
-    place = other + jnp.asarray([0.0, 0.0, 0.053], z.dtype)
-    return _pad(*_pick_and_place(cfg, pos, q, place, cube_grasp_quat(other_q)))
+    # the site 7 mm above the held cube's resting height on the other cube (centres 50 mm apart; the cube hangs
+    # 0-5 mm below the site in the grasp), over the lower cube's centre with the measured horizontal grasp offset:
+    # pressed onto the lower cube, the contact stores energy that throws both on release
+    place = other + jnp.asarray([0.0, 0.0, STACK_DZ], z.dtype)
+    return _pad(*_pick_and_place(cfg, pos, q, place, cube_grasp_quat(other_q), held_offset(z, pos)))
 
 
 def _plan_unstack(cfg, z, obj, place_xy):
@@ -237,6 +274,10 @@ def _plan_hang(cfg, z, obj, place_xy):
     sv = lambda p: _servo(z, LOOP_LOCAL, p, up)  # noqa: E731
     wps = [
         _wp(grasp.at[2].add(0.1), q_grasp, OPEN),
+        # a guarded descent: stop 5 cm above the grasp (the pads still clear the rim) until the site is within
+        # 4 mm, then go down; near the robot's base the arm's path drifts centimetres along the fingers while
+        # descending in one go, and a finger lands on the rim
+        _wp(grasp.at[2].add(0.05), q_grasp, OPEN),
         _wp(grasp, q_grasp, OPEN),
         _wp(grasp, q_grasp, CLOSED),
         _wp(grasp.at[2].set(0.3), q_hang, CLOSED),
@@ -248,8 +289,8 @@ def _plan_hang(cfg, z, obj, place_xy):
         _wp(z[L.EE_POS], q_hang, OPEN),
         _wp(site_rest.at[2].add(0.12), q_hang, OPEN),
     ]
-    hold = [0, 3, cfg.grip_steps, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
-    tol = [0.01, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
+    hold = [cfg.settle_steps, 2, 3, cfg.grip_steps, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
+    tol = [0.004, 0.004, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
     return _pad(wps, hold, tol)
 
 

@@ -24,6 +24,10 @@ from findjax.sim import rotations as rot
 CUBE_HALF = 0.025
 MUG_HALF_Z = 0.045
 BOWL_CENTER = (0.45, -0.22)
+# a cube's place in the bowl: the two slots BOWL_SLOT either side of the centre along x, 54 mm apart (the
+# fingers close roughly along y and stay clear of the rim); one cube alone sits in the -x slot, where the
+# scripted expert puts a first cube, leaving the other slot for a second
+BOWL_SLOT = 0.027
 CABINET_TOP = 0.14
 
 # cube arrangements: (a_where, b_where) with where in {table, bowl, on_other, cabinet}
@@ -102,8 +106,8 @@ def sample_layout(key: jax.Array, cfg: LayoutConfig = LayoutConfig()) -> jax.Arr
     pa = jnp.select(
         [arr == 1, arr == 3, arr == 4, arr == 6],
         [
-            jnp.concatenate([bowl, jnp.array([table_z])]),
-            jnp.concatenate([bowl + jnp.array([0.0, -0.037]), jnp.array([table_z])]),
+            jnp.concatenate([bowl + jnp.array([-BOWL_SLOT, 0.0]) + jit, jnp.array([table_z])]),
+            jnp.concatenate([bowl + jnp.array([-BOWL_SLOT, 0.0]), jnp.array([table_z])]),
             jnp.concatenate([xb + jit, jnp.array([top_z])]),
             jnp.concatenate([cab, jnp.array([CABINET_TOP + CUBE_HALF])]),
         ],
@@ -112,8 +116,8 @@ def sample_layout(key: jax.Array, cfg: LayoutConfig = LayoutConfig()) -> jax.Arr
     pb = jnp.select(
         [arr == 2, arr == 3, arr == 5, arr == 7],
         [
-            jnp.concatenate([bowl, jnp.array([table_z])]),
-            jnp.concatenate([bowl + jnp.array([0.0, 0.037]), jnp.array([table_z])]),
+            jnp.concatenate([bowl + jnp.array([-BOWL_SLOT, 0.0]) + jit, jnp.array([table_z])]),
+            jnp.concatenate([bowl + jnp.array([BOWL_SLOT, 0.0]), jnp.array([table_z])]),
             jnp.concatenate([xa + jit, jnp.array([top_z])]),
             jnp.concatenate([cab, jnp.array([CABINET_TOP + CUBE_HALF])]),
         ],

@@ -1,0 +1,42 @@
+"""The base policy's premature release on the experts' real plans (no physics: plans are pure functions of z)."""
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from findjax.agent.evaluate import sample_task_layouts
+from findjax.policy import scripted as S
+from findjax.policy.base import release_early
+from findjax.sim import layout as L
+
+
+def _z_for(task):
+    """A scene-state vector with the poses of a fresh layout where ``task`` is feasible (flags unused by plans)."""
+    lay = np.asarray(sample_task_layouts(jax.random.PRNGKey(0), 1))[task]
+    z = np.zeros(L.Z_SIZE, np.float32)
+    z[:22] = lay[:22]
+    z[L.EE_POS] = (0.45, 0.0, 0.3)
+    return z
+
+
+def test_release_early_drops_from_above_the_place_and_never_regrips():
+    cfg = S.ExpertConfig()
+    for task in (0, 1, 2, 3):  # pick and place: ... lower (closed), loosen (RELAX), open, retreat
+        z = _z_for(task)
+        wps, hold, tol, n = (np.asarray(x) for x in S.PLANS[task](cfg, z, np.int32(0), np.asarray([0.38, 0.0], np.float32)))
+        out = np.asarray(release_early(wps, n, 0.05))
+        g = wps[:, 7]
+        lower = int(np.nonzero(g == S.CLOSED)[0].max())
+        assert g[lower + 1] == S.RELAX and g[lower + 2] == S.OPEN
+        for k in (lower, lower + 1):  # both become an open command 5 cm above the lowering point
+            np.testing.assert_allclose(out[k, :3], wps[lower, :3] + [0, 0, 0.05], atol=1e-6)
+            assert out[k, 7] == S.OPEN
+        np.testing.assert_array_equal(out[:lower], wps[:lower])  # approach, grasp, carry, guarded descent kept
+        np.testing.assert_array_equal(out[lower + 2:], wps[lower + 2:])
+        assert not np.any(out[lower:n, 7] >= 0.5), "after the early release nothing closes again"
+
+
+def test_release_early_leaves_plans_without_a_release_alone():
+    wps = np.zeros((S.K, 8), np.float32)
+    wps[:, 7] = S.OPEN
+    np.testing.assert_array_equal(np.asarray(release_early(wps, 6, 0.05)), wps)
