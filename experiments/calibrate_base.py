@@ -14,6 +14,7 @@ import time
 
 import findjax  # noqa: F401
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from findjax.agent.evaluate import make_evaluator, success_rates
@@ -22,10 +23,18 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 
 
-def scaled(imp: Imperfection, s: float) -> Imperfection:
-    """Every imperfection multiplied by ``s`` (early-release probabilities capped at 1)."""
-    return imp._replace(bias_m=tuple(b * s for b in imp.bias_m), jitter_m=tuple(j * s for j in imp.jitter_m),
-                        early_release=tuple(min(1.0, e * s) for e in imp.early_release), noise_m=imp.noise_m * s)
+def scaled(imp: Imperfection, s) -> Imperfection:
+    """Every imperfection multiplied by ``s`` (early-release probabilities capped at 1). ``s`` may be a traced
+    scalar, so one compiled evaluator serves a whole sweep."""
+    s = jnp.asarray(s, jnp.float32)
+    return imp._replace(bias_m=jnp.asarray(imp.bias_m, jnp.float32) * s,
+                        jitter_m=jnp.asarray(imp.jitter_m, jnp.float32) * s,
+                        early_release=jnp.minimum(1.0, jnp.asarray(imp.early_release, jnp.float32) * s),
+                        noise_m=imp.noise_m * s)
+
+
+def _json_imp(imp: Imperfection) -> dict:
+    return {k: (np.asarray(v, np.float64).round(5).tolist() if not isinstance(v, (int, float)) else v) for k, v in imp._asdict().items()}
 
 
 def main(argv=None):
@@ -41,16 +50,24 @@ def main(argv=None):
     a = p.parse_args(argv)
     ws = Workspace()
     res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "tasks": list(NAMES)}
-    runs = []
+    runs = []  # (name, episodes, evaluate(key) -> EvalResult, imperfection for the record)
     for which in a.which.split(","):
         if which == "expert":
-            runs.append(("expert", Imperfection.perfect(), a.expert_episodes or a.episodes))
+            n = a.expert_episodes or a.episodes
+            reset, act = make_base_policy(Imperfection.perfect())
+            ev = jax.jit(make_evaluator(ws, reset, act, n))
+            runs.append(("expert", n, ev, Imperfection.perfect()))
         else:
+            # one program for the whole sweep: the scale is an argument
+            def ev_scaled(key, sc, n=a.episodes):
+                reset, act = make_base_policy(scaled(Imperfection(), sc))
+                return make_evaluator(ws, reset, act, n)(key)
+
+            ev_s = jax.jit(ev_scaled)
             for sc in (float(x) for x in a.scales.split(",")):
-                runs.append(("base" if sc == 1.0 else f"base_x{sc:g}", scaled(Imperfection(), sc), a.episodes))
-    for which, imp, episodes in runs:
-        reset, act = make_base_policy(imp)
-        ev = jax.jit(make_evaluator(ws, reset, act, episodes))
+                runs.append(("base" if sc == 1.0 else f"base_x{sc:g}", a.episodes,
+                             lambda key, sc=sc: ev_s(key, sc), scaled(Imperfection(), sc)))
+    for which, episodes, ev, imp in runs:
         t0 = time.perf_counter()
         out = ev(jax.random.PRNGKey(a.seed))
         jax.block_until_ready(out)
@@ -59,7 +76,7 @@ def main(argv=None):
         res[which] = {"episodes_per_task": episodes, "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
                       "feasible": np.asarray(out.feasible).sum(1).tolist(),
                       "mean_length": np.asarray(out.length).mean(1).round(1).tolist(),
-                      "wall_s (compile + run)": round(dt, 1), "imperfection": imp._asdict()}
+                      "wall_s (compile + run)": round(dt, 1), "imperfection": _json_imp(imp)}
         print(which, json.dumps(res[which]), flush=True)
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:  # after every run, so a run cut short keeps what finished
