@@ -12,7 +12,7 @@ import pytest
 
 from findjax.train.config import ConfigError, parse_overrides, resolve
 
-# small enough to compile once and run in seconds: 4 workspaces, chunks of 50 steps, a tiny learner
+# small enough to compile once and run in seconds: 4 workspaces, chunks of 100 steps, a tiny learner
 TINY = [
     "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=800", "run.checkpoint_every=1",
     "train.num_workspaces=4", "train.chunk_steps=100", "train.min_online=64",
@@ -76,7 +76,7 @@ def test_tiny_training_end_to_end(reference):
 
 def test_config_errors_name_the_field():
     cases = {
-        "train.window=0": "train",
+        "train.window=0": "window",
         "loop.eps=0": "loop.eps",
         "loop.eps=1.5": "loop.eps",
         "train.learner.nosuch=1": "train.learner.nosuch",

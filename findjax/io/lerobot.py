@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from findjax.io.atomic import atomic_write, fsync_dir, tmp_name
+from findjax.io.atomic import atomic_write, atomic_write_text, fsync_dir, tmp_name
 
 __all__ = [
     "CODEBASE_VERSION",
@@ -182,10 +182,6 @@ def _next_chunk_file(chunk_index: int, file_index: int, chunks_size: int) -> tup
 
 
 _fsync_dir, _tmp_name, _atomic_write = fsync_dir, tmp_name, atomic_write
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def _atomic_write_parquet(path: Path, tables: Sequence[Any]) -> None:
@@ -947,7 +943,7 @@ class DatasetWriter:
                           total_frames=self._total_frames, total_tasks=len(self._tasks),
                           chunks_size=self.chunks_size, data_files_size_in_mb=self.data_files_size_in_mb,
                           video_files_size_in_mb=self.video_files_size_in_mb, fps=self.fps, features=self.features)
-        _atomic_write_text(self.root / INFO_PATH, _json_dumps(info))
+        atomic_write_text(self.root / INFO_PATH, _json_dumps(info))
 
     def _commit(self) -> None:
         """Data file -> episodes metadata -> tasks -> stats -> info.json (the commit record), each atomic."""
@@ -957,7 +953,7 @@ class DatasetWriter:
             _atomic_write_parquet(self.root / TASKS_PATH, [_tasks_table(list(self._tasks))])
             self._committed_tasks = len(self._tasks)
         if self._rows:
-            _atomic_write_text(self.root / STATS_PATH, _json_dumps(_stats_to_json(self._dataset_stats())))
+            atomic_write_text(self.root / STATS_PATH, _json_dumps(_stats_to_json(self._dataset_stats())))
         self._write_info()
 
 

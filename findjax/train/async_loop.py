@@ -11,8 +11,9 @@ Threads and queues:
   (``queue.Queue``). Before each episode it takes the newest parameters from the latest-only queue, if any came;
 - the **learner** takes transitions out of the FIFO in order and inserts them host-side into the replay buffer
   (fixed-size, padded, one jitted insert program), then runs one jitted ``learner.update`` (``cfg.utd`` critic
-  updates) and publishes its parameters (copied to host memory, so the collector never shares a buffer the
-  learner may overwrite) into a :class:`LatestQueue` of size 1: a newer set replaces an unread older one.
+  updates) and publishes its parameters (device arrays: immutable, and the update does not donate its inputs,
+  so a published set stays valid while the learner moves on) into a :class:`LatestQueue` of size 1: a newer set
+  replaces an unread older one.
   Before ``min_replay`` transitions it only drains the FIFO; from then on it takes at most ``steps_per_update``
   new transitions per update (the update-to-data ratio), and keeps updating on the replay when none arrive;
 - "ahead" = transitions the collector put into the FIFO minus transitions the learner has taken out of it. At
@@ -125,7 +126,8 @@ class LearnerSide:
 
     ``insert(rows)`` appends host rows through one jitted insert of ``insert_chunk`` rows (padded, masked);
     ``update()`` runs one jitted ``learner.update`` on mixed batches (``hparams.offline_fraction`` of offline rows
-    when an offline buffer with data is given, else online only). ``params()`` copies the parameters to host.
+    when an offline buffer with data is given, else online only). ``params()`` gives the current parameters (on
+    device, no copy); ``last_metrics`` the last update's metrics, fetched to host when read.
     """
 
     def __init__(self, cfg: LearnerConfig, hparams: Hparams, *, capacity: int = 100_000, min_replay: int | None = None,
@@ -147,7 +149,7 @@ class LearnerSide:
         self.state = jax.jit(self.learner.init)(k_init, hparams)
         self.updates = 0
         self.inserted = 0
-        self.last_metrics: dict[str, float] = {}
+        self._metrics = None
         self._insert = jax.jit(R.insert)
         batch_size = cfg.batch_size
         learner = self.learner
@@ -178,16 +180,22 @@ class LearnerSide:
             self.online = self._insert(self.online, batch, valid)
             self.inserted += m
 
-    def update(self) -> dict[str, float]:
+    def update(self) -> dict:
         self._key, k = jax.random.split(self._key)
         self.state, metrics = self._update(self.state, self.offline, self.online, k, self.hparams)
         self.updates += 1
-        self.last_metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        return self.last_metrics
+        self._metrics = metrics  # left on the device: fetching every update would stall the learner thread
+        return metrics
+
+    @property
+    def last_metrics(self) -> dict[str, float]:
+        if self._metrics is None:
+            return {}
+        return {k: float(v) for k, v in jax.device_get(self._metrics).items()}
 
     def params(self):
-        """The current parameters as a host (numpy) pytree."""
-        return jax.device_get(self.state.params)
+        """The current parameters (device arrays; no copy: nothing donates or mutates them)."""
+        return self.state.params
 
 
 # ---------------------------------------------------------------------------------------------------------------

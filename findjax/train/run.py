@@ -31,8 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from findjax.agent import curriculum as C
-from findjax.agent.evaluate import make_evaluator
+from findjax.agent.evaluate import make_evaluator, task_rates
 from findjax.agent.stats import CATEGORIES
+from findjax.io.atomic import atomic_write_text
 from findjax.io.checkpoint import CheckpointManager
 from findjax.io.metrics import MetricLogger
 from findjax.policy.base import make_base_policy
@@ -158,12 +159,6 @@ def load_episodes(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in EPISODE_FIELDS}
 
 
-def _write_text(path: pathlib.Path, text: str) -> None:
-    from findjax.io.atomic import atomic_write
-
-    atomic_write(path, lambda tmp: pathlib.Path(tmp).write_text(text))
-
-
 def _member_keys(seed: int, rows: list[dict]) -> jax.Array:
     base = jax.random.PRNGKey(seed)
     return jnp.stack([jax.random.fold_in(base, r["seed_index"]) for r in rows])
@@ -221,7 +216,7 @@ def run(
         raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
     outdir.mkdir(parents=True, exist_ok=True)
     if not resume:
-        _write_text(cfg_path, json.dumps(config, indent=1))
+        atomic_write_text(cfg_path, json.dumps(config, indent=1))
 
     tr = trainer or Trainer(res, S)
     keys = _member_keys(rc.seed, rows)
@@ -244,12 +239,11 @@ def run(
             return None, []
         t0 = time.perf_counter()
         r = tr.evaluate(_fold(eval_keys, index), st.learner.params, hp)
-        succ, feas = np.asarray(r.success), np.asarray(r.feasible)  # [S, 8, E]
+        rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
         dt = time.perf_counter() - t0
         recs = []
         for i in range(S):
-            n = feas[i].sum(1)
-            rate = (succ[i] & feas[i]).sum(1) / np.maximum(n, 1)
+            rate, n = rates[i], counts[i]
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"],
                    "eval_index": index, "online_steps": online, "mean_success": float(rate.mean()),
                    "success": {NAMES[t]: float(rate[t]) for t in range(8)},
@@ -273,12 +267,15 @@ def run(
     for c in range(start_chunk, rc.chunks):
         tc = time.perf_counter()
         state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
-        m = jax.device_get(m)
+        # one transfer per chunk: the chunk's metrics and the counters the log reads
+        m, h = jax.device_get((m, dict(
+            env_steps=state.env_steps, updates=state.updates, episodes=state.loop.episodes.sum(-1),
+            replay=state.online.size, refused=state.online.refused, interv=state.loop.interventions.sum(1),
+            p_task=C.success_rate(state.loop.curriculum))))  # p_task [S, scopes, 8], interv [S, 4]
         dt = time.perf_counter() - tc
         online = (c + 1) * W * cfg.chunk_steps
         ended, judged, oracle, task = (np.asarray(m[k]) for k in ("ended", "reward", "success", "task"))
-        p_task = np.asarray(C.success_rate(state.loop.curriculum))  # [S, scopes, 8]
-        interv = np.asarray(state.loop.interventions).sum(1)  # [S, 4]
+        p_task, interv = h["p_task"], h["interv"]
         rec_last = []
         for i in range(S):
             t_idx, w_idx = np.nonzero(ended[i])  # time-major, then workspace index: the curriculum's order
@@ -286,16 +283,16 @@ def run(
             upd = np.asarray(m["updated"][i])
             lm = {k: (float(np.asarray(v[i])[upd].mean()) if upd.any() else None) for k, v in m["learner"].items()}
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"], "chunk": c,
-                   "online_steps": online, "vectorised_steps": int(state.env_steps[i]),
-                   "critic_updates": int(state.updates[i]) * cfg.learner.utd,
-                   "episodes": int(np.asarray(state.loop.episodes[i]).sum()),
+                   "online_steps": online, "vectorised_steps": int(h["env_steps"][i]),
+                   "critic_updates": int(h["updates"][i]) * cfg.learner.utd,
+                   "episodes": int(h["episodes"][i]),
                    "episodes_this_chunk": int(len(t_idx)),
                    "oracle_success_this_chunk": float(oracle[i][ended[i]].mean()) if len(t_idx) else None,
                    "rolling_success": float(np.mean(windows[i])) if windows[i] else None,
                    "curriculum_p": {NAMES[t]: float(p_task[i, 0, t]) for t in range(8)},
                    "tasks_sampled": np.bincount(task[i][ended[i]], minlength=8).tolist() if len(t_idx) else [0] * 8,
                    "interventions": {CATEGORIES[k]: int(interv[i, k]) for k in range(4)},
-                   "online_replay": int(state.online.size[i]), "refused_transitions": int(state.online.refused[i]),
+                   "online_replay": int(h["replay"][i]), "refused_transitions": int(h["refused"][i]),
                    "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()), "learner": lm,
                    "chunk_s": round(dt, 3), "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
             metrics_log.log(online, _flat(rec))
@@ -323,7 +320,7 @@ def run(
     summary = {"run": str(outdir), "chunks_done": start_chunk + done_here, "members": rows,
                "last_metrics": rec_last, "last_eval": last_eval,
                "wall_s_this_process": round(time.perf_counter() - t_start, 1), "conventions": conventions}
-    _write_text(outdir / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(outdir / "summary.json", json.dumps(summary, indent=1))
     summary["state"] = state
     return summary
 
@@ -349,12 +346,11 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     params = restored.tree["state"].learner.params
     ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
     r = tr.evaluate(ev_keys, params, hp)
-    succ, feas = np.asarray(r.success), np.asarray(r.feasible)
+    rates, _ = task_rates(r.success, r.feasible)  # [S, 8]
     out = {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
            "seed": seed, "members": []}
     for i, row in enumerate(rows):
-        n = feas[i].sum(1)
-        rate = (succ[i] & feas[i]).sum(1) / np.maximum(n, 1)
+        rate = rates[i]
         out["members"].append({**row, "mean_success": float(rate.mean()),
                                "success": {NAMES[t]: float(rate[t]) for t in range(8)}})
     return out
