@@ -113,9 +113,11 @@ def test_parameters_latest_only_and_versions_increase(learner_factory):
     # the collector picked up fewer sets than were published: the rest were replaced unread
     assert len(set(v)) - 1 + s["params_dropped"] <= s["params_published"]
     assert s["params_dropped"] >= 1
-    # parameters handed to the collector are host copies (numpy), not the learner's device buffers
+    # parameters handed to the collector are the learner's device arrays, still alive and intact after the
+    # learner moved on (nothing donates or overwrites a published set)
     leaves = jax.tree.leaves(env.params_seen[-1])
-    assert leaves and all(isinstance(x, np.ndarray) for x in leaves)
+    assert leaves and all(isinstance(x, jax.Array) and not x.is_deleted() for x in leaves)
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
 
 
 def test_collector_pauses_when_too_far_ahead(learner_factory):

@@ -392,17 +392,17 @@ def test_interrupted_commit_is_ignored_then_repaired(tmp_path, episodes, monkeyp
     w = L.DatasetWriter(root, FPS, FEATURES)
     w.add_episode(episodes[0], "a")
     w.add_episode(episodes[1], "a")
-    real = L._atomic_write_text
+    real = L.atomic_write_text
 
     def failing(path, text):
         if Path(path).name == "info.json":
             raise OSError("simulated crash before the commit record")
         real(path, text)
 
-    monkeypatch.setattr(L, "_atomic_write_text", failing)
+    monkeypatch.setattr(L, "atomic_write_text", failing)
     with pytest.raises(OSError, match="simulated"):
         w.add_episode(episodes[2], "a new task")
-    monkeypatch.setattr(L, "_atomic_write_text", real)
+    monkeypatch.setattr(L, "atomic_write_text", real)
     with pytest.raises(RuntimeError, match="resume"):
         w.add_episode(episodes[2], "a")
     # data file, episodes parquet and tasks.parquet already hold episode 2 / its task; info.json does not

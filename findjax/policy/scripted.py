@@ -33,7 +33,7 @@ OPEN, CLOSED = 0.0, 1.0
 # came with the stack fixes in experiments/RESULTS.md)
 RELAX = 0.6
 
-BOWL_MAX_X = 0.045  # a cube's centre at most this far off the bowl's centre along x (the rim at 75 mm)
+BOWL_MAX_X = 0.04  # a cube's centre at most this far off the bowl's centre along x (the rim at 75 mm)
 HANDLE_Y, HANDLE_Z, HANDLE_X0 = 0.27, 0.075, 0.475  # drawer handle centre when closed (x decreases as it opens)
 DRAWER_MAX = 0.15
 BRANCH_A = (0.63, -0.02, 0.22)  # branch axis (world): post end ...

@@ -24,10 +24,11 @@ from findjax.sim import rotations as rot
 CUBE_HALF = 0.025
 MUG_HALF_Z = 0.045
 BOWL_CENTER = (0.45, -0.22)
-# a cube's place in the bowl: the two slots BOWL_SLOT either side of the centre along x, 54 mm apart (the
-# fingers close roughly along y and stay clear of the rim); one cube alone sits in the -x slot, where the
-# scripted expert puts a first cube, leaving the other slot for a second
-BOWL_SLOT = 0.027
+# a cube's place in the bowl: two slots BOWL_SLOT either side of the centre along x, 72 mm apart (two cubes of any
+# yaw, half-diagonal 35.4 mm, do not overlap; a cube's far corner stays inside the rim's 75 mm; the fingers close
+# roughly along y and stay clear of the rim); one cube alone sits in the -x slot, where the scripted expert puts a
+# first cube, leaving the other slot for a second
+BOWL_SLOT = 0.036
 CABINET_TOP = 0.14
 
 # cube arrangements: (a_where, b_where) with where in {table, bowl, on_other, cabinet}
