@@ -46,9 +46,11 @@ for sec in "$@"; do
       run 140 learner python3 benchmarks/bench_learner.py --out "$OUT" ;;
     calibrate)   # expert and base policy success on fresh layouts
       run ${CAL_LIMIT:-280} calibrate python3 experiments/calibrate_base.py --episodes ${EPISODES:-1024} \
-          --expert-episodes ${EXPERT_EPISODES:-4096} --scales ${SCALES:-1} --out "$OUT/base_policy.json" ;;
+          --expert-episodes ${EXPERT_EPISODES:-1024} \
+          --repeats ${REPEATS:-1} --expert-repeats ${EXPERT_REPEATS:-4} --scales ${SCALES:-1} \
+          --which ${CAL_WHICH:-expert,base} --out "$OUT/base_policy.json" ;;
     reset_free)  # the persistent loop, 1024 workspaces x 50 episodes
-      run ${RF_LIMIT:-300} reset_free python3 experiments/reset_free.py --workspaces 1024 --episodes 50 \
+      run ${RF_LIMIT:-300} reset_free python3 experiments/reset_free.py --workspaces ${RF_WORKSPACES:-1024} --episodes ${RF_EPISODES:-50} \
           --policy ${RF_POLICY:-expert,base} --out "$OUT/reset_free.json" ;;
     train)
       run ${TRAIN_LIMIT:-540} train python3 -m findjax.cli train --preset gpu --out "$OUT/train" ;;

@@ -46,17 +46,20 @@ def main(argv=None):
                    "early-release probability, noise) by each of these, e.g. 0.5,1,1.5 (a calibration sweep)")
     p.add_argument("--expert-episodes", type=int, default=None, help="episodes per task for the expert "
                    "(default: --episodes)")
+    p.add_argument("--repeats", type=int, default=1, help="run every compiled evaluator this many times on fresh "
+                   "keys and pool the episodes (episodes per task = repeats x the batch; one compile)")
+    p.add_argument("--expert-repeats", type=int, default=None, help="--repeats for the expert (default: --repeats)")
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "base_policy.json"))
     a = p.parse_args(argv)
     ws = Workspace()
     res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "tasks": list(NAMES)}
-    runs = []  # (name, episodes, evaluate(key) -> EvalResult, imperfection for the record)
+    runs = []  # (name, episodes, evaluate(key) -> EvalResult, imperfection for the record, repeats)
     for which in a.which.split(","):
         if which == "expert":
             n = a.expert_episodes or a.episodes
             reset, act = make_base_policy(Imperfection.perfect())
             ev = jax.jit(make_evaluator(ws, reset, act, n))
-            runs.append(("expert", n, ev, Imperfection.perfect()))
+            runs.append(("expert", n, ev, Imperfection.perfect(), a.expert_repeats or a.repeats))
         else:
             # one program for the whole sweep: the scale is an argument
             def ev_scaled(key, sc, n=a.episodes):
@@ -66,17 +69,23 @@ def main(argv=None):
             ev_s = jax.jit(ev_scaled)
             for sc in (float(x) for x in a.scales.split(",")):
                 runs.append(("base" if sc == 1.0 else f"base_x{sc:g}", a.episodes,
-                             lambda key, sc=sc: ev_s(key, sc), scaled(Imperfection(), sc)))
-    for which, episodes, ev, imp in runs:
+                             lambda key, sc=sc: ev_s(key, sc), scaled(Imperfection(), sc), a.repeats))
+    for which, episodes, ev, imp, repeats in runs:
         t0 = time.perf_counter()
-        out = ev(jax.random.PRNGKey(a.seed))
-        jax.block_until_ready(out)
+        outs = []
+        for r in range(repeats):
+            o = ev(jax.random.fold_in(jax.random.PRNGKey(a.seed), r))
+            outs.append(jax.device_get(o))
+            if r == 0:
+                t_first = time.perf_counter() - t0
+        out = jax.tree.map(lambda *x: np.concatenate(x, axis=1), *outs)
         dt = time.perf_counter() - t0
         rate, mean = success_rates(out)
-        res[which] = {"episodes_per_task": episodes, "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
+        res[which] = {"episodes_per_task": episodes * repeats, "batches": repeats, "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
                       "feasible": np.asarray(out.feasible).sum(1).tolist(),
                       "mean_length": np.asarray(out.length).mean(1).round(1).tolist(),
-                      "wall_s (compile + run)": round(dt, 1), "imperfection": _json_imp(imp)}
+                      "wall_s (compile + run)": round(dt, 1),
+                      "wall_s first batch (compile + run)": round(t_first, 1), "imperfection": _json_imp(imp)}
         print(which, json.dumps(res[which]), flush=True)
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:  # after every run, so a run cut short keeps what finished

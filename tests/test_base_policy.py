@@ -40,3 +40,39 @@ def test_release_early_leaves_plans_without_a_release_alone():
     wps = np.zeros((S.K, 8), np.float32)
     wps[:, 7] = S.OPEN
     np.testing.assert_array_equal(np.asarray(release_early(wps, 6, 0.05)), wps)
+
+
+def test_last_waypoint_waits_for_the_scene_to_rest():
+    """``done`` only after every object was at rest ``final_steps`` consecutive steps (the loop judges then)."""
+    cfg = S.ExpertConfig()
+    z = _z_for(7)
+    for f in ("a_at_rest", "b_at_rest", "mug_at_rest"):
+        z[L.FLAG[f]] = 1.0
+    wps = np.zeros((S.K, 8), np.float32)
+    wps[:, :3] = z[L.EE_POS]  # every waypoint reached where the hand is
+    hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.01, np.float32), 3
+    st = S.expert_reset(7, z)._replace(idx=np.int32(n - 1))
+    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
+    follow = jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])
+
+    def steps_to_done(z, limit=100):
+        s = st
+        for t in range(1, limit + 1):
+            s = follow(s, z)
+            if bool(s.done):
+                return t
+        return None
+
+    assert steps_to_done(z) == cfg.final_steps
+    moving = z.copy()
+    moving[L.FLAG["mug_at_rest"]] = 0.0
+    assert steps_to_done(moving) == cfg.max_wp_steps  # capped, as every waypoint is
+    # a mug rocking (at rest every other step) never counts as at rest: capped
+    s, t = st, 0
+    while not bool(s.done):
+        t += 1
+        s = follow(s, z if t % 2 else moving)
+    assert t == cfg.max_wp_steps
+    # an earlier waypoint does not wait for the scene
+    s = follow(st._replace(idx=np.int32(0)), moving)
+    assert int(s.idx) == 1 and not bool(s.done)

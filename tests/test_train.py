@@ -21,7 +21,7 @@ TINY = [
 ]
 
 
-# the resume test runs two more processes: without the independent evaluation, they trace only the chunk
+# the resume test's killed process runs without the independent evaluation: it traces only the chunk
 NO_EVAL = TINY + ["run.eval_rollouts=0", "run.eval_every=0"]
 
 
@@ -133,8 +133,9 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
     proc.wait()
     assert not (out / "checkpoints" / "ckpt_0000000003.npz").exists()
 
-    r = subprocess.run(cmd + ["--resume"], env=_env(), capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    # resume here, with this module's compiled chunk (the CLI's --resume calls the same run.run(resume=True));
+    # a third process would spend a minute tracing the same program again
+    run.run("cpu", NO_EVAL, out=str(out), resume=True, quiet=True, trainer=no_eval)
 
     like = {"state": ref_summary["state"]}
     a, meta_a = load_checkpoint(ref_out / "checkpoints" / "ckpt_0000000003.npz", like=like)

@@ -126,12 +126,12 @@ def test_drawer_opens_and_closes_full_range(sim):
     ws = sim.ws
     states = sim.init(_layouts("both_table", 0.0))
     d = jax.tree.map(lambda x: x[0], states.data)
-    push = lambda f: jax.jit(  # noqa: E731
-        lambda x: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
-            qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x))
-    opened = push(30.0)(d)
+    # one program for both pushes: the force is an argument
+    push = jax.jit(lambda x, f: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
+        qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x))
+    opened = push(d, jnp.float32(30.0))
     assert float(opened.qpos[ws.drawer_qadr]) == pytest.approx(0.15, abs=0.003)
-    closed = push(-30.0)(opened)
+    closed = push(opened, jnp.float32(-30.0))
     assert float(closed.qpos[ws.drawer_qadr]) == pytest.approx(0.0, abs=0.003)
 
 

@@ -93,7 +93,7 @@ def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S
 
     def act(st: BaseState, z, key):
         ex = st.expert
-        wps, hold, tol, n = S.plan(cfg, ex.task, ex.obj, ex.place_xy, z)
+        wps, hold, tol, n = S.plan(cfg, ex.task, ex.obj, ex.place_xy, z, ex.mug_quat0)
         wps = wps.at[:, :3].add(st.offset)
         wps = jnp.where(st.early, release_early(wps, n, imp.early_dz), wps)
         action, ex = S.follow(cfg, ex, wps, hold, tol, n, z)

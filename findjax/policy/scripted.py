@@ -23,10 +23,10 @@ import jax.numpy as jnp
 from findjax.agent import feasibility as F
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
-from findjax.sim.layouts import BOWL_CENTER as BOWL, BOWL_SLOT
+from findjax.sim.layouts import BOWL_CENTER as BOWL, BOWL_SLOT, HANG_QUAT
 from findjax.sim.workspace import DOWN_QUAT
 
-K = 12  # waypoints per plan (padded)
+K = 13  # waypoints per plan (padded)
 OPEN, CLOSED = 0.0, 1.0
 # a loosened grip before letting go of a cube (finger target 16 mm: the 5 cm cube is still held, with ~40 % of the
 # closed grip's force), a softer release than opening from the full squeeze (its own effect was not isolated: it
@@ -52,8 +52,9 @@ UNHANG_TURN_RATE = 0.15  # rad: the commanded turn runs at most this far ahead o
 UNHANG_GRASP_DZ = 0.006  # grasp the hanging mug close to its centre of mass: less twist on the pads
 UNHANG_TURN_STEPS = 15
 UNHANG_GRASP_DY = 0.0086  # the mug's centre of mass lies this far towards the handle (mug frame y)
-UNHANG_HANG_QUAT = (0.85353, 0.51241, 0.05142, -0.07923)  # the settled hanging mug (layouts.HANG_QUAT)
 UNHANG_SLIDE_TILT = 0.15  # rad about world x: the mug's tilt while its loop passes the tip
+UNHANG_MAX_TURN = 0.26  # rad (15 deg): the grasp follows the mug's start orientation at most this far from HANG_QUAT
+UNHANG_CLEAR_Z = 0.33  # gripper-site height over the approach point before coming down to it (the tree's top ~0.27)
 SERVO_TRUST = 0.02  # metres
 STACK_DZ = 0.057  # gripper site above the lower cube's centre at release (resting cube centres: 0.050)
 PLACE_SPOTS = ((0.38, 0.0), (0.46, 0.06), (0.38, 0.1), (0.5, -0.04), (0.44, -0.06))
@@ -67,6 +68,8 @@ class ExpertConfig(NamedTuple):
     # steps held above the mug before descending onto it: the hand's turn to the grasp yaw (up to 90 deg at the
     # IK's 0.12 rad per step) finishes there; descending while still turning drifts the fingers onto the rim
     settle_steps: int = 12
+    # the last waypoint is left only after every object has been at rest this many consecutive steps (``follow``)
+    final_steps: int = 5
 
 
 class ExpertState(NamedTuple):
@@ -77,6 +80,8 @@ class ExpertState(NamedTuple):
     t_wp: jax.Array  # int32 steps spent on the current waypoint
     t: jax.Array  # int32 steps since the episode started
     done: jax.Array  # bool
+    mug_quat0: jax.Array  # [4] the mug's orientation at the episode's start (unhang: the hand's grasp orientation)
+    rest_t: jax.Array  # int32 consecutive steps with every object at rest
 
 
 def _cube(z, obj):
@@ -294,12 +299,18 @@ def _plan_hang(cfg, z, obj, place_xy):
     return _pad(wps, hold, tol)
 
 
-def _plan_unhang(cfg, z, obj, place_xy):
+def _plan_unhang(cfg, z, obj, place_xy, mug_quat0=None):
     pm, qm = z[L.MUG_POS], z[L.MUG_QUAT]
+    mug_quat0 = qm if mug_quat0 is None else mug_quat0
     dt = z.dtype
     R = rot.to_mat(qm)
-    # hand from the settled hang pose (a constant): a hand that followed the measured mug would follow its slip
-    q_grasp = _mug_hand_quat(jnp.asarray(UNHANG_HANG_QUAT, dt) / jnp.linalg.norm(jnp.asarray(UNHANG_HANG_QUAT, dt)))
+    # hand from the mug's pose at the episode's start, held fixed: a hand that followed the measured mug would
+    # follow its slip during the grasp, and the settled hang pose of fresh layouts (HANG_QUAT) is not where the
+    # loop leaves the mug (a hang leaves it 5-12 deg from it, a failed unhang up to 50 deg); at most
+    # UNHANG_MAX_TURN from HANG_QUAT, since the hand for a mug twisted far round the branch is out of the arm's reach
+    q_hang = jnp.asarray(HANG_QUAT, dt) / jnp.linalg.norm(jnp.asarray(HANG_QUAT, dt))
+    q0 = mug_quat0 / jnp.maximum(jnp.linalg.norm(mug_quat0), 1e-9)
+    q_grasp = _mug_hand_quat(_toward(q_hang, q0 * jnp.sign(jnp.dot(q0, q_hang) + 1e-9), UNHANG_MAX_TURN))
     # grasp straight above the mug's centre of mass (offset towards the handle): no gravity twist on the pads
     grasp = pm + R @ jnp.asarray([0.0, UNHANG_GRASP_DY, UNHANG_GRASP_DZ], dt)
     approach = pm + R @ jnp.asarray([0.0, 0.0, 0.11], dt)
@@ -323,6 +334,10 @@ def _plan_unhang(cfg, z, obj, place_xy):
     sc = lambda p: _servo(z, (0.0, 0.0, 0.0), p, qm, UNHANG_GRASP_DZ)  # noqa: E731
     site_place = place_c + jnp.asarray([0.0, 0.0, UNHANG_GRASP_DZ], dt)
     wps = [
+        # over the approach point first: in the loop the arm starts wherever the last episode left it, often low
+        # on the table's far side, and the straight path to the approach point (beside the tilted mug) ran
+        # through the tree
+        _wp(approach.at[2].max(UNHANG_CLEAR_Z), q_grasp, OPEN),
         _wp(approach, q_grasp, OPEN),
         _wp(grasp, q_grasp, OPEN),
         _wp(z[L.EE_POS], q_grasp, CLOSED),  # close where the hand is (a target following the mug would drag it)
@@ -336,8 +351,8 @@ def _plan_unhang(cfg, z, obj, place_xy):
         _wp(z[L.EE_POS], q_up, OPEN),
         _wp(site_place.at[2].add(0.12), q_up, OPEN),
     ]
-    hold = [0, 3, cfg.grip_steps, 3, UNHANG_TURN_STEPS, 2, 2, 0, 10, 3, cfg.grip_steps, 0]
-    tol = [0.01, 0.004, 1.0, 0.004, 0.004, 0.004, 0.005, 0.015, 0.015, 0.004, 1.0, 0.02]
+    hold = [0, 0, 3, cfg.grip_steps, 3, UNHANG_TURN_STEPS, 2, 2, 0, 10, 3, cfg.grip_steps, 0]
+    tol = [0.03, 0.01, 0.004, 1.0, 0.004, 0.004, 0.004, 0.005, 0.015, 0.015, 0.004, 1.0, 0.02]
     return _pad(wps, hold, tol)
 
 
@@ -345,10 +360,13 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
          _plan_unhang)
 
 
-def plan(cfg: ExpertConfig, task, obj, place_xy, z):
-    """(waypoints [K, 8], hold [K], tol [K], n) for one workspace."""
-    branches = [lambda z, o, p, f=f: f(cfg, z, o, p) for f in PLANS]
-    return jax.lax.switch(jnp.clip(task, 0, len(PLANS) - 1), branches, z, obj, place_xy)
+def plan(cfg: ExpertConfig, task, obj, place_xy, z, mug_quat0=None):
+    """(waypoints [K, 8], hold [K], tol [K], n) for one workspace. ``mug_quat0``: the mug's orientation at the
+    episode's start (default: as in z)."""
+    mug_quat0 = z[L.MUG_QUAT] if mug_quat0 is None else mug_quat0
+    branches = [lambda z, o, p, q, f=f: f(cfg, z, o, p) for f in PLANS[:-1]]
+    branches.append(lambda z, o, p, q: _plan_unhang(cfg, z, o, p, q))
+    return jax.lax.switch(jnp.clip(task, 0, len(PLANS) - 1), branches, z, obj, place_xy, mug_quat0)
 
 
 def choose_object(task, z):
@@ -372,23 +390,33 @@ def expert_reset(task, z) -> ExpertState:
     obj = choose_object(task, z)
     return ExpertState(
         task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(z, obj), idx=jnp.int32(0),
-        t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False),
+        t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
+        rest_t=jnp.int32(0),
     )
 
 
 def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
-    """Hold the current waypoint of a plan until reached (and held), then move on: (action [8], next state)."""
+    """Hold the current waypoint of a plan until reached (and held), then move on: (action [8], next state).
+
+    The last waypoint is left (``done``) only after every object has been at rest for ``final_steps`` consecutive
+    steps: the judge needs a scene at rest, and the loop judges the scene the moment the policy signals done. A
+    released mug still slides along the branch to the post, and a mug set down rocks: its velocity passes under
+    the rest threshold for a step at a turning point, so one at-rest step is not enough. ``max_wp_steps`` caps the
+    wait as it caps every waypoint."""
     i = jnp.minimum(st.idx, K - 1)
     action = wps[i]
     err = jnp.linalg.norm(z[L.EE_POS] - action[:3])
     t_wp = st.t_wp + 1
-    advance = (t_wp >= hold[i]) & ((err < tol[i]) | (t_wp >= cfg.max_wp_steps))
+    at_rest = (z[L.A_AT_REST] > 0.5) & (z[L.B_AT_REST] > 0.5) & (z[L.MUG_AT_REST] > 0.5)
+    rest_t = jnp.where(at_rest, st.rest_t + 1, 0)
+    reached = (err < tol[i]) & ((rest_t >= cfg.final_steps) | (st.idx < n - 1))
+    advance = (t_wp >= hold[i]) & (reached | (t_wp >= cfg.max_wp_steps))
     idx = jnp.where(advance, jnp.minimum(st.idx + 1, n), st.idx)
-    nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n))
+    nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n), rest_t=rest_t)
     return action, nxt
 
 
 def expert_step(cfg: ExpertConfig, st: ExpertState, z):
     """(action [8], next state). The action holds the current waypoint; ``done`` after the last one."""
-    wps, hold, tol, n = plan(cfg, st.task, st.obj, st.place_xy, z)
+    wps, hold, tol, n = plan(cfg, st.task, st.obj, st.place_xy, z, st.mug_quat0)
     return follow(cfg, st, wps, hold, tol, n, z)

@@ -1,0 +1,97 @@
+"""Where a policy fails inside the persistent loop: every ended episode's task, verdict and scenes, kept for study.
+
+    python experiments/loop_failures.py --workspaces 16 --steps 3000 --out loop_failures.npz
+
+Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
+default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
+verdict, the length, whether a recovery followed, the scene state at its start (``z_pre``) and at its last step
+(``z_end``), the gripper site at its start and the task of the episode before it in that workspace. Prints the
+in-loop success per task and, per task, the success split by the task that came before (the scene the loop left
+is what fresh layouts do not have). Small batches (16) on CPU; the same on a GPU at any size.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import findjax  # noqa: F401
+import jax
+import numpy as np
+
+from findjax.agent.loop import LoopParams, make_loop
+from findjax.policy.base import Imperfection, make_base_policy
+from findjax.sim import layout as L
+from findjax.sim.workspace import Workspace
+from findjax.tasks import NAMES
+
+
+def collect(which: str, W: int, steps: int, chunk: int, seed: int) -> dict:
+    ws = Workspace()
+    reset, act = make_base_policy(Imperfection.perfect() if which == "expert" else Imperfection())
+    init, step = make_loop(ws, W, reset, act)
+    params = LoopParams()
+
+    @jax.jit
+    def run_chunk(st, key):
+        def body(s, k):
+            z_pre = s.z_pre
+            s, ev, (z, _, _, _) = step(s, k, params)
+            return s, (ev.ended, ev.task, ev.success, ev.intervention, ev.ep_len, z_pre, z)
+        return jax.lax.scan(body, st, jax.random.split(key, chunk))
+
+    key = jax.random.PRNGKey(seed)
+    st = jax.jit(lambda k: init(k, params))(jax.random.fold_in(key, 0))
+    out = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "length", "z_pre", "z_end")}
+    for n in range(-(-steps // chunk)):
+        t0 = time.perf_counter()
+        st, (ended, task, succ, interv, length, z_pre, z) = jax.device_get(run_chunk(st, jax.random.fold_in(key, n + 1)))
+        ti, wi = np.nonzero(ended)
+        for name, arr in (("task", task), ("success", succ), ("intervention", interv), ("length", length),
+                          ("z_pre", z_pre), ("z_end", z)):
+            out[name].append(arr[ti, wi])
+        out["workspace"].append(wi)
+        out["step"].append(ti + n * chunk)
+        print(f"chunk {n}: {time.perf_counter() - t0:.1f} s, {len(ti)} episodes ended", flush=True)
+    r = {k: np.concatenate(v) for k, v in out.items()}
+    order = np.lexsort((r["step"], r["workspace"]))
+    r = {k: v[order] for k, v in r.items()}
+    first = np.r_[True, r["workspace"][1:] != r["workspace"][:-1]]
+    # the task before, in the same workspace (-1: the first episode, or the one after a recovery)
+    prev = np.where(first, -1, np.r_[-1, r["task"][:-1]])
+    prev = np.where(~first & np.r_[False, r["intervention"][:-1]], -1, prev)
+    r["prev_task"] = prev
+    r["ee_start"] = r["z_pre"][:, L.EE_POS]
+    return r
+
+
+def summarize(r: dict) -> None:
+    print("task: in-loop success (episodes); by the task before (-1 = fresh layout)")
+    for t in range(8):
+        m = r["task"] == t
+        if not m.any():
+            continue
+        parts = []
+        for p in np.unique(r["prev_task"][m]):
+            mp = m & (r["prev_task"] == p)
+            parts.append(f"{'fresh' if p < 0 else NAMES[p]} {r['success'][mp].mean():.0%} ({mp.sum()})")
+        print(f"  {NAMES[t]}: {r['success'][m].mean():.1%} ({m.sum()}) | " + ", ".join(parts))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--policy", default="expert", choices=("expert", "base"))
+    p.add_argument("--workspaces", type=int, default=16)
+    p.add_argument("--steps", type=int, default=3000, help="control steps (every workspace)")
+    p.add_argument("--chunk", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
+    a = p.parse_args(argv)
+    r = collect(a.policy, a.workspaces, a.steps, a.chunk, a.seed)
+    summarize(r)
+    np.savez_compressed(a.out, **r)
+    print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
