@@ -154,6 +154,11 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
 
     assert strip(_records(out / "metrics.jsonl")) == strip(_records(ref_out / "metrics.jsonl"))
 
+    # the command line's --resume reaches the same checks: a changed configuration is refused, naming the section
+    r = subprocess.run(cmd + ["--set", "run.chunks=4", "--resume"], env=_env(), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode != 0 and "differs" in r.stdout + r.stderr and "run" in r.stdout + r.stderr, r.stderr[-2000:]
+
 
 def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):
     from findjax.agent.stats import stats_from_run
