@@ -14,12 +14,10 @@ correct:
 - noise: Gaussian noise of std ``noise_m`` on every commanded position.
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
-Measured (H100, 1024 fresh layouts per task, experiments/RESULTS.md) with the expert before its stack / hang
-fixes and the earlier drawer defaults (6 / 4 mm offsets, no early release): a 63.0 % mean, above the paper's
-~55 %, with the drawer pair near 99 % and stack / unhang at 23 % / 13 %. The drawer pair now has larger offsets and
-an early release (opening the hand before the pull ends); these defaults and the fixed expert have **not been
-measured yet**: ``SCALES=0.5,0.75,1,1.5,2 bash benchmarks/gpu.sh calibrate`` is the sweep (one compiled program,
-the scale traced) from which per-task scales are to be chosen.
+Measured (H100, experiments/RESULTS.md, `benchmarks/gpu.sh calibrate`): these defaults give a **56.0 %** mean over
+1024 fresh layouts per task (10.6 % unhang to 90.2 % unstack), the paper's fine-tuned pi0.5 being ~55 %; the
+imperfection scaled by 0.75 / 1.5 gives 65.4 % / 41.3 %. That was with the expert at commit 733eaa2; the expert's
+in-loop changes after it (unhang's grasp and approach, the wait for a scene at rest) are not re-measured here.
 """
 from __future__ import annotations
 

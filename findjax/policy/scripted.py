@@ -364,6 +364,7 @@ def plan(cfg: ExpertConfig, task, obj, place_xy, z, mug_quat0=None):
     """(waypoints [K, 8], hold [K], tol [K], n) for one workspace. ``mug_quat0``: the mug's orientation at the
     episode's start (default: as in z)."""
     mug_quat0 = z[L.MUG_QUAT] if mug_quat0 is None else mug_quat0
+    # only unhang (the last plan) reads the mug's start orientation; the others take the common four arguments
     branches = [lambda z, o, p, q, f=f: f(cfg, z, o, p) for f in PLANS[:-1]]
     branches.append(lambda z, o, p, q: _plan_unhang(cfg, z, o, p, q))
     return jax.lax.switch(jnp.clip(task, 0, len(PLANS) - 1), branches, z, obj, place_xy, mug_quat0)
