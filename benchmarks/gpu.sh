@@ -5,7 +5,7 @@
 # `.anchors` (a copy of ../shared/anchors), then:
 #
 #   bash benchmarks/gpu.sh sim playground learner   # sections: sim simvar playground learner calibrate
-#                                                   #   reset_free train (any order, any subset)
+#                                                   #   reset_free train sweep study (any order, any subset)
 #
 # Every section writes its JSON under $OUT and its log to $OUT/<section>.log; a section that fails or runs past
 # its time limit is reported and the next one runs.
@@ -51,9 +51,19 @@ for sec in "$@"; do
           --which ${CAL_WHICH:-expert,base} --out "$OUT/base_policy.json" ;;
     reset_free)  # the persistent loop, 1024 workspaces x 50 episodes
       run ${RF_LIMIT:-300} reset_free python3 experiments/reset_free.py --workspaces ${RF_WORKSPACES:-1024} --episodes ${RF_EPISODES:-50} \
-          --policy ${RF_POLICY:-expert,base} --out "$OUT/reset_free.json" ;;
+          --policy ${RF_POLICY:-expert,base} --max-chunks ${RF_MAX_CHUNKS:-100} --out "$OUT/reset_free.json" ;;
     train)
       run ${TRAIN_LIMIT:-540} train python3 -m findjax.cli train --preset gpu --out "$OUT/train" ;;
+    sweep)       # findjax sweep --preset gpu with SWEEP_ARGS (variants, overrides, --time-budget); back as $OUT/sweep.tgz
+      rm -rf /tmp/sweep
+      run ${SWEEP_LIMIT:-400} sweep python3 -m findjax.cli sweep --preset gpu --out /tmp/sweep ${SWEEP_ARGS:-}
+      tar czf "$OUT/sweep.tgz" -C /tmp --exclude=checkpoints sweep && ls -l "$OUT/sweep.tgz" ;;
+    study)       # the paper's study (experiments/study.py), 3 variants x 5 seeds in one program; the run folder
+                 # (less its checkpoints) comes back as one archive, $OUT/study.tgz
+      rm -rf /tmp/study
+      run ${STUDY_LIMIT:-560} study python3 experiments/study.py ${STUDY:-ablation} --preset gpu --seeds ${SEEDS:-5} \
+          --out /tmp/study --no-figures ${STUDY_ARGS:-}
+      tar czf "$OUT/study.tgz" -C /tmp --exclude=checkpoints study && ls -l "$OUT/study.tgz" ;;
     *) echo "unknown section $sec" ;;
   esac
 done

@@ -32,7 +32,7 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
     T = TIME_LIMIT[task]
 
     def act(st, z):
-        w, h, tol, k = S.plan(cfg, task, st.obj, st.place_xy, z, st.mug_quat0)
+        w, h, tol, k = S.PLANS[task](cfg, z, st)
         return S.follow(cfg, st, w, h, tol, k, z)
 
     def run(key):

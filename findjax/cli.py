@@ -4,6 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+
+_T0 = time.monotonic()  # --time-budget counts from the process's start (imports and compiles included)
 
 import findjax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 
@@ -53,12 +56,15 @@ def _cmd_train(args) -> int:
 
     try:
         res = run.run(preset=args.preset, overrides=_train_overrides(args), out=args.out,
-                      variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume)
+                      variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume,
+                      deadline=None if args.time_budget is None else _T0 + args.time_budget,
+                      final_reserve_s=args.final_reserve)
     except ConfigError as e:
         print(f"findjax {args.cmd}: configuration error: {e}", file=sys.stderr)
         return 2
     res.pop("state", None)
-    print(json.dumps({k: res[k] for k in ("run", "chunks_done", "last_eval", "wall_s_this_process")}, indent=1))
+    print(json.dumps({k: res[k] for k in ("run", "chunks_done", "stopped_by_budget", "last_eval", "final_eval",
+                                          "wall_s_this_process")}, indent=1))
     return 0
 
 
@@ -108,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
         t.add_argument("--seed", type=int, default=None, help="first seed (run.seed)")
         t.add_argument("--out", default=out, help="run folder")
         t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+        t.add_argument("--time-budget", type=float, default=None, metavar="S",
+                       help="wall-clock seconds for this process: no chunk starts that would pass it (less "
+                            "--final-reserve); the final evaluation still runs and the run stays resumable")
+        t.add_argument("--final-reserve", type=float, default=0.0, metavar="S",
+                       help="seconds of --time-budget kept for the final evaluation")
 
     t = sub.add_parser("train", help="FIND training (fused jitted loop); the default is a small CPU run")
     train_args(t, "runs/train")

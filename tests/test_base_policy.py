@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import jax
+import pytest
 import numpy as np
 
 from findjax.agent.evaluate import sample_task_layouts
@@ -23,7 +24,8 @@ def test_release_early_drops_from_above_the_place_and_never_regrips():
     cfg = S.ExpertConfig()
     for task in (0, 1, 2, 3):  # pick and place: ... lower (closed), loosen (RELAX), open, retreat
         z = _z_for(task)
-        wps, hold, tol, n = (np.asarray(x) for x in S.PLANS[task](cfg, z, np.int32(0), np.asarray([0.38, 0.0], np.float32)))
+        st = S.expert_reset(task, z)._replace(obj=np.int32(0), place_xy=np.asarray([0.38, 0.0], np.float32))
+        wps, hold, tol, n = (np.asarray(x) for x in S.PLANS[task](cfg, z, st))
         out = np.asarray(release_early(wps, n, 0.05))
         g = wps[:, 7]
         lower = int(np.nonzero(g == S.CLOSED)[0].max())
@@ -76,3 +78,49 @@ def test_last_waypoint_waits_for_the_scene_to_rest():
     # an earlier waypoint does not wait for the scene
     s = follow(st._replace(idx=np.int32(0)), moving)
     assert int(s.idx) == 1 and not bool(s.done)
+
+
+def test_waypoint_counts_as_reached_against_the_executed_command():
+    """A residual that shifts the command by its correction: the waypoint is reached where the arm reached the
+    shifted command (``ExpertState.executed``), not where the base policy proposed; without the note the base
+    waits out ``max_wp_steps`` (the correction would be punished with a time-out)."""
+    cfg = S.ExpertConfig()
+    z = _z_for(0)
+    wps = np.zeros((S.K, 8), np.float32)
+    wps[:, :3] = z[L.EE_POS] + np.asarray([0.012, 0.0, 0.0], np.float32)  # proposed 12 mm beside the hand
+    hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.004, np.float32), 3
+    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
+    follow = jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])
+    st = S.expert_reset(0, z)
+    assert int(follow(st, z).idx) == 0  # the arm is not at the proposal
+    proposed = np.concatenate([wps[0, :3], [1, 0, 0, 0, 0]]).astype(np.float32)
+    executed = proposed.copy()
+    executed[:3] = z[L.EE_POS]  # the residual moved the command onto the hand
+    noted = st.executed(proposed, executed)
+    np.testing.assert_allclose(noted.shift, [-0.012, 0.0, 0.0], atol=1e-7)
+    assert int(follow(noted, z).idx) == 1
+    # the base policy's state forwards the note to its expert's
+    from findjax.policy.base import make_base_policy
+
+    reset, _ = make_base_policy()
+    b = reset(jax.random.PRNGKey(0), 0, z).executed(proposed, executed)
+    np.testing.assert_allclose(b.expert.shift, noted.shift)
+
+
+def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
+    """The lift after the grasp goes to a height fixed from the cube's start height: with the cube held and
+    rising, a height taken from the cube as it is now rose with it (the arm flew to 0.6 m)."""
+    cfg = S.ExpertConfig()
+    z = _z_for(1)
+    st = S.expert_reset(1, z)
+    lift = lambda z: float(np.asarray(S.PLANS[1](cfg, z, st)[0])[3, 2])  # noqa: E731  waypoint 3: the lift
+    assert lift(z) == pytest.approx(cfg.carry_z)
+    held = z.copy()
+    for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
+        held[sl.start + 2] += 0.15  # the cube carried 15 cm up with the hand
+    assert lift(held) == pytest.approx(cfg.carry_z)
+    # a cube starting on a high support (the cabinet top) lifts 6 cm above where it started
+    high = z.copy()
+    for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
+        high[sl.start + 2] = 0.165
+    assert float(np.asarray(S.PLANS[1](cfg, high, S.expert_reset(1, high))[0])[3, 2]) == pytest.approx(0.225)

@@ -230,6 +230,24 @@ def test_hparams_are_traced_and_vmappable(fx):
     assert float(mv["critic_loss"][0]) != float(mv["critic_loss"][1])
 
 
+def test_actor_waits_for_its_warmup_then_moves(fx):
+    """``hparams.actor_warmup`` (traced, so a sweep can vary it in one program): the actor and the temperature stay
+    exactly at their initial values for that many critic updates while the critic trains, then move."""
+    data = filled(fx, _toy_transitions(256, jax.random.PRNGKey(13), done=0.0))
+    hp = config.default_hparams(CFG, actor_warmup=21.0)  # the 4th actor step comes after critic update 20
+    s0 = fx.init(jax.random.PRNGKey(0), hp)
+    s1, _ = train(fx, s0, data, data, jax.random.PRNGKey(1), hp, 2)  # 20 critic updates, 4 actor steps, all idle
+    assert int(s1.step) == 20 and int(s1.actor_step) == 4
+    for x, y in zip(jax.tree.leaves(s0.params.actor), jax.tree.leaves(s1.params.actor)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert float(s1.log_temp) == float(s0.log_temp)
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree.leaves(s0.params.critic), jax.tree.leaves(s1.params.critic)))
+    s2, _ = train(fx, s1, data, data, jax.random.PRNGKey(2), hp, 1)
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree.leaves(s1.params.actor), jax.tree.leaves(s2.params.actor)))
+
+
 def test_presampled_batches_path(fx):
     """update(state, Transition[utd, B], ...) runs the same algorithm on given minibatches."""
     hp = config.default_hparams(CFG)

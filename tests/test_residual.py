@@ -9,12 +9,14 @@ from findjax.policy import residual
 from findjax.rl import config, encoders, redq
 from findjax.sim import layout as L
 
-SPACE = config.ee_pose_space((0.2, -0.4, 0.0), (0.8, 0.4, 0.6))
+# the hand-worked numbers below use a whole unit of quaternion range; the default is EE_QUAT_DELTA_RANGE
+SPACE = config.ee_pose_space((0.2, -0.4, 0.0), (0.8, 0.4, 0.6), delta_range=(0.3, 0.4, 0.3, 1, 1, 1, 1, 0.5))
 
 
 def test_action_spaces():
     assert SPACE.dim == 8 and SPACE.renormalise_quat
-    np.testing.assert_allclose(SPACE.delta_range, [0.3, 0.4, 0.3, 1, 1, 1, 1, 0.5])
+    default = config.ee_pose_space((0.2, -0.4, 0.0), (0.8, 0.4, 0.6))
+    np.testing.assert_allclose(default.delta_range, [0.3, 0.4, 0.3] + [config.EE_QUAT_DELTA_RANGE] * 4 + [0.5])
     droid = config.droid_joint_velocity_space()
     assert droid.dim == 8 and not droid.renormalise_quat and droid.low[7] == 0.0 and droid.high[7] == 1.0
     with pytest.raises(ValueError, match="8 dims"):

@@ -72,7 +72,9 @@ def make_evaluator(ws: Workspace, policy_reset: Callable, policy_act: Callable, 
             k_a, k_r = jax.random.split(k)
             a, pol2 = jax.vmap(policy_act)(pol, z, jax.random.split(k_a, N))
             if action_fn is not None:
-                a = action_fn(a, z, task, k_r, *action_args)
+                a_base, a = a, action_fn(a, z, task, k_r, *action_args)
+                if hasattr(pol2, "executed"):  # a scripted base checks its waypoints against the command executed
+                    pol2 = pol2.executed(a_base, a)
             a = jnp.where(ended[:, None], last, a)
             sim = jax.vmap(ws.step)(sim, a)
             done = pol2.expert.done if hasattr(pol2, "expert") else pol2.done

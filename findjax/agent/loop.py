@@ -182,6 +182,8 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
         z = v_scene(st.sim)
         base_action, pol = v_act(st.policy, z, _ws_keys(k_act))
         action = _action(base_action, z, st.task, k_res, action_args)
+        if action_fn is not None and hasattr(pol, "executed"):  # a scripted base checks its waypoints against
+            pol = pol.executed(base_action, action)                # the command executed (policy.scripted.follow)
         sim = v_step(st.sim, action)
         z_post = v_scene(sim)
         ep_t = st.ep_t + 1

@@ -53,6 +53,10 @@ class BaseState(NamedTuple):
     offset: jax.Array  # [3] this episode's shift of every waypoint
     early: jax.Array  # bool: this episode releases early
 
+    def executed(self, proposed, executed) -> "BaseState":
+        """See ``ExpertState.executed``: waypoints count as reached against the executed command."""
+        return self._replace(expert=self.expert.executed(proposed, executed))
+
 
 def _bias_dirs(seed: int) -> jax.Array:
     """[8, 3] one fixed horizontal direction per task (the policy's systematic error)."""
@@ -91,7 +95,7 @@ def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S
 
     def act(st: BaseState, z, key):
         ex = st.expert
-        wps, hold, tol, n = S.plan(cfg, ex.task, ex.obj, ex.place_xy, z, ex.mug_quat0)
+        wps, hold, tol, n = S.plan(cfg, ex, z)
         wps = wps.at[:, :3].add(st.offset)
         wps = jnp.where(st.early, release_early(wps, n, imp.early_dz), wps)
         action, ex = S.follow(cfg, ex, wps, hold, tol, n, z)

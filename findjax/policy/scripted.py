@@ -82,6 +82,17 @@ class ExpertState(NamedTuple):
     done: jax.Array  # bool
     mug_quat0: jax.Array  # [4] the mug's orientation at the episode's start (unhang: the hand's grasp orientation)
     rest_t: jax.Array  # int32 consecutive steps with every object at rest
+    # [3] executed minus proposed position of the last step (a residual's correction; 0 without one): a waypoint
+    # counts as reached where the arm reached the command it was given (``follow``)
+    shift: jax.Array
+    # the chosen cube's height at the episode's start: the lift after the grasp goes above it (a height taken from
+    # the held cube as it rises would rise with it, and the arm chased it up to 0.6 m until the waypoint timed out)
+    obj_z0: jax.Array
+
+    def executed(self, proposed, executed) -> "ExpertState":
+        """This state told what was executed instead of its proposal (any batch shape): ``shift = (executed -
+        proposed)[..., :3]``. The loop and the evaluator call it after a residual (``action_fn``) acts."""
+        return self._replace(shift=(jnp.asarray(executed) - jnp.asarray(proposed))[..., :3].astype(jnp.float32))
 
 
 def _cube(z, obj):
@@ -121,12 +132,13 @@ def held_offset(z, held_pos):
     return d * jnp.minimum(1.0, SERVO_TRUST / jnp.maximum(jnp.linalg.norm(d), 1e-9))
 
 
-def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, place_quat=None, offset=None):
+def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None):
     """Approach above, descend, close, lift, carry, lower, open, retreat. ``place_pos`` is where the object's
-    centre goes. With ``offset`` (``held_offset``, measured from the object at ``grasp_pos``) the waypoints that
-    carry the object add it, and the opening and the retreat centre the hand over the object's centre instead: the
-    offset measured while the fingers open and slide feeds back into the target and walks the hand sideways, and a
-    finger then drags the released object off its support."""
+    centre goes; the lift after the grasp goes to ``carry_z`` or 6 cm above ``lift_from`` (the cube's height at
+    the episode's start), whichever is higher. With ``offset`` (``held_offset``, measured from the object at
+    ``grasp_pos``) the waypoints that carry the object add it, and the opening and the retreat centre the hand
+    over the object's centre instead: the offset measured while the fingers open and slide feeds back into the
+    target and walks the hand sideways, and a finger then drags the released object off its support."""
     place_quat = grasp_quat if place_quat is None else place_quat
     up = lambda p, h: p.at[2].set(h)  # noqa: E731
     above = up(grasp_pos, grasp_pos[2] + 0.1)
@@ -136,7 +148,7 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, place_quat=None, offs
         _wp(above, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, CLOSED),
-        _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, grasp_pos[2] + 0.06)), grasp_quat, CLOSED),
+        _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, lift_from + 0.06)), grasp_quat, CLOSED),
         _wp(up(site, jnp.maximum(cfg.carry_z, place_pos[2] + 0.06)), place_quat, CLOSED),
         # a guarded, slowing descent (3 cm and 1.2 cm above, each reached within 4 mm): lowered in one move at
         # full speed, the held object hits its support and bounces in the grasp
@@ -152,8 +164,8 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, place_quat=None, offs
     return wps, hold, tol
 
 
-def _plan_into_bowl(cfg, z, obj, place_xy):
-    pos, quat, other = _cube(z, obj)
+def _plan_into_bowl(cfg, z, st):
+    pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat)
     bowl = jnp.asarray(BOWL, z.dtype)
     # two cubes fit side by side along world x (findjax.sim.layouts.BOWL_SLOT): a first cube goes to the -x slot,
@@ -164,32 +176,32 @@ def _plan_into_bowl(cfg, z, obj, place_xy):
     x2 = jnp.clip(other[0] + away * 2 * BOWL_SLOT, bowl[0] - BOWL_MAX_X, bowl[0] + BOWL_MAX_X)
     target_xy = jnp.where(other_in, jnp.stack([x2, bowl[1]]), bowl - jnp.asarray([BOWL_SLOT, 0.0], z.dtype))
     place = jnp.concatenate([target_xy, jnp.asarray([0.03], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
 
 
-def _plan_out_of_bowl(cfg, z, obj, place_xy):
-    pos, quat, other = _cube(z, obj)
+def _plan_out_of_bowl(cfg, z, st):
+    pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat)
-    place = jnp.concatenate([place_xy, jnp.asarray([0.027], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place))
+    place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
 
 
-def _plan_stack(cfg, z, obj, place_xy):
-    pos, quat, other = _cube(z, obj)
+def _plan_stack(cfg, z, st):
+    pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat)
-    other_q = jnp.where(obj == 0, z[L.CUBE_B_QUAT], z[L.CUBE_A_QUAT])
+    other_q = jnp.where(st.obj == 0, z[L.CUBE_B_QUAT], z[L.CUBE_A_QUAT])
     # the site 7 mm above the held cube's resting height on the other cube (centres 50 mm apart; the cube hangs
     # 0-5 mm below the site in the grasp), over the lower cube's centre with the measured horizontal grasp offset:
     # pressed onto the lower cube, the contact stores energy that throws both on release
     place = other + jnp.asarray([0.0, 0.0, STACK_DZ], z.dtype)
-    return _pad(*_pick_and_place(cfg, pos, q, place, cube_grasp_quat(other_q), held_offset(z, pos)))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, cube_grasp_quat(other_q), held_offset(z, pos)))
 
 
-def _plan_unstack(cfg, z, obj, place_xy):
-    pos, quat, other = _cube(z, obj)
+def _plan_unstack(cfg, z, st):
+    pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat)
-    place = jnp.concatenate([place_xy, jnp.asarray([0.027], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place))
+    place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
 
 
 def _drawer_plan(cfg, z, target_opening):
@@ -210,11 +222,11 @@ def _drawer_plan(cfg, z, target_opening):
     return _pad(wps, [0, 3, cfg.grip_steps, 3, cfg.grip_steps, 0], [0.01, 0.004, 1.0, 0.006, 1.0, 0.02])
 
 
-def _plan_open(cfg, z, obj, place_xy):
+def _plan_open(cfg, z, st):
     return _drawer_plan(cfg, z, DRAWER_MAX + 0.004)
 
 
-def _plan_close(cfg, z, obj, place_xy):
+def _plan_close(cfg, z, st):
     return _drawer_plan(cfg, z, -0.004)
 
 
@@ -259,7 +271,7 @@ def _loop_at(x, lz, dtype):
     return jnp.asarray([x, BRANCH_A[1], lz], dtype)
 
 
-def _plan_hang(cfg, z, obj, place_xy):
+def _plan_hang(cfg, z, st):
     pm, qm = z[L.MUG_POS], z[L.MUG_QUAT]
     # grasp: across the body, top-down, yaw taken from the mug (upright on the table)
     q_grasp = _mug_hand_quat(_upright_yaw_quat(qm))
@@ -299,9 +311,9 @@ def _plan_hang(cfg, z, obj, place_xy):
     return _pad(wps, hold, tol)
 
 
-def _plan_unhang(cfg, z, obj, place_xy, mug_quat0=None):
+def _plan_unhang(cfg, z, st):
     pm, qm = z[L.MUG_POS], z[L.MUG_QUAT]
-    mug_quat0 = qm if mug_quat0 is None else mug_quat0
+    mug_quat0, place_xy = st.mug_quat0, st.place_xy
     dt = z.dtype
     R = rot.to_mat(qm)
     # hand from the mug's pose at the episode's start, held fixed: a hand that followed the measured mug would
@@ -360,14 +372,12 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
          _plan_unhang)
 
 
-def plan(cfg: ExpertConfig, task, obj, place_xy, z, mug_quat0=None):
-    """(waypoints [K, 8], hold [K], tol [K], n) for one workspace. ``mug_quat0``: the mug's orientation at the
-    episode's start (default: as in z)."""
-    mug_quat0 = z[L.MUG_QUAT] if mug_quat0 is None else mug_quat0
-    # only unhang (the last plan) reads the mug's start orientation; the others take the common four arguments
-    branches = [lambda z, o, p, q, f=f: f(cfg, z, o, p) for f in PLANS[:-1]]
-    branches.append(lambda z, o, p, q: _plan_unhang(cfg, z, o, p, q))
-    return jax.lax.switch(jnp.clip(task, 0, len(PLANS) - 1), branches, z, obj, place_xy, mug_quat0)
+def plan(cfg: ExpertConfig, st: ExpertState, z):
+    """(waypoints [K, 8], hold [K], tol [K], n) for one workspace: the plan of ``st.task`` for the scene ``z`` as it
+    is now, with what was fixed at the episode's start read from ``st`` (the cube, the put-down spot, the mug's
+    start orientation, the cube's start height)."""
+    branches = [lambda z, st, f=f: f(cfg, z, st) for f in PLANS]
+    return jax.lax.switch(jnp.clip(st.task, 0, len(PLANS) - 1), branches, z, st)
 
 
 def choose_object(task, z):
@@ -392,7 +402,8 @@ def expert_reset(task, z) -> ExpertState:
     return ExpertState(
         task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(z, obj), idx=jnp.int32(0),
         t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
-        rest_t=jnp.int32(0),
+        rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
+        obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
     )
 
 
@@ -403,10 +414,15 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
     steps: the judge needs a scene at rest, and the loop judges the scene the moment the policy signals done. A
     released mug still slides along the branch to the post, and a mug set down rocks: its velocity passes under
     the rest threshold for a step at a turning point, so one at-rest step is not enough. ``max_wp_steps`` caps the
-    wait as it caps every waypoint."""
+    wait as it caps every waypoint.
+
+    "Reached" compares the arm with the waypoint as executed: shifted by the correction the last executed action
+    made to this policy's proposal (``st.shift``, set by ``ExpertState.executed``). Without it, a residual that
+    cancels a base policy's offset keeps the arm away from the biased waypoint, every waypoint waits out
+    ``max_wp_steps``, and the episode times out exactly when the correction is right."""
     i = jnp.minimum(st.idx, K - 1)
     action = wps[i]
-    err = jnp.linalg.norm(z[L.EE_POS] - action[:3])
+    err = jnp.linalg.norm(z[L.EE_POS] - (action[:3] + st.shift))
     t_wp = st.t_wp + 1
     at_rest = (z[L.A_AT_REST] > 0.5) & (z[L.B_AT_REST] > 0.5) & (z[L.MUG_AT_REST] > 0.5)
     rest_t = jnp.where(at_rest, st.rest_t + 1, 0)
@@ -419,5 +435,5 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
 
 def expert_step(cfg: ExpertConfig, st: ExpertState, z):
     """(action [8], next state). The action holds the current waypoint; ``done`` after the last one."""
-    wps, hold, tol, n = plan(cfg, st.task, st.obj, st.place_xy, z, st.mug_quat0)
+    wps, hold, tol, n = plan(cfg, st, z)
     return follow(cfg, st, wps, hold, tol, n, z)

@@ -74,8 +74,20 @@ class ActionSpace:
         return self.kind == "ee_pose"
 
 
+# The residual's range on the quaternion's components (action units per unit of the actor's output). Half the
+# bound width (1.0) let an untrained actor, following its critic's still random action gradient, drive the
+# quaternion's components near their limit within ~200 actor updates, turning the hand by degrees, and grasps
+# failed (H100 sweep, fifth session: success 0.58 -> 0.15 in 51k online steps); the simulated base policy's errors
+# are positional, and 0.05 bounds the turn at the default residual scale 0.1 to about half a degree.
+EE_QUAT_DELTA_RANGE = 0.05
+
+
 def ee_pose_space(pos_low=DEFAULT_EE_POS_LOW, pos_high=DEFAULT_EE_POS_HIGH, delta_range=None) -> ActionSpace:
-    """The simulation's 8-D action: ee position inside the workspace box, unit quaternion wxyz, gripper in [0, 1]."""
+    """The simulation's 8-D action: ee position inside the workspace box, unit quaternion wxyz, gripper in [0, 1].
+    Default ``delta_range``: half the box on position, ``EE_QUAT_DELTA_RANGE`` on the quaternion, 0.5 on the
+    gripper."""
+    if delta_range is None:
+        delta_range = tuple(0.5 * (b - a) for a, b in zip(pos_low, pos_high)) + (EE_QUAT_DELTA_RANGE,) * 4 + (0.5,)
     return ActionSpace("ee_pose", tuple(pos_low) + (-1.0,) * 4 + (0.0,), tuple(pos_high) + (1.0,) * 4 + (1.0,),
                        delta_range)
 
@@ -175,6 +187,7 @@ class Hparams(NamedTuple):
     actor_weight_decay: jnp.ndarray
     max_grad_norm: jnp.ndarray      # used where LearnerConfig.use_grad_clip; inf = no clipping
     init_temperature: jnp.ndarray   # read by ``init`` only (so a sweep can vmap it too)
+    actor_warmup: jnp.ndarray       # critic updates before the actor (and temperature) start to move
 
 
 def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
@@ -184,7 +197,7 @@ def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
         critic_lr=3e-4, actor_lr=3e-4, temp_lr=3e-4, gamma=0.99, tau=0.005,
         target_entropy=-0.5 * cfg.act_dim, residual_scale=0.1, gate_delta=0.0, gate_on=1.0,
         offline_fraction=0.5, critic_weight_decay=0.0, actor_weight_decay=0.0, max_grad_norm=float("inf"),
-        init_temperature=0.01,
+        init_temperature=0.01, actor_warmup=0.0,
     )
     unknown = set(overrides) - set(values)
     if unknown:
@@ -202,6 +215,7 @@ SOURCES = {
     "critic_layer_norm": "RLPD: LayerNorm in the critic (ResFiT uses it too and ablates it)",
     "batch_size": "REDQ / RLPD: 256",
     "critic_lr/actor_lr/temp_lr": "REDQ / RLPD: 3e-4, Adam",
+    "actor_warmup": "ResFiT: 10k critic-only updates before the actor trains (default 0 here, as REDQ / RLPD)",
     "gamma": "REDQ / RLPD: 0.99",
     "tau": "REDQ / RLPD: Polyak 0.005",
     "target_entropy": "RLPD: -|A| / 2 (REDQ and SAC use -|A|)",

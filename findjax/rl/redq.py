@@ -272,7 +272,8 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
 
         (loss, aux), grads = jax.value_and_grad(loss_of_actor, has_aux=True)(p.actor)
         grads = _mean(grads)
-        updates, aopt = opt.update(grads, state.actor_opt, p.actor, lr=hp.actor_lr,
+        warm = state.step >= hp.actor_warmup  # critic updates so far: the actor waits for a trained critic
+        updates, aopt = opt.update(grads, state.actor_opt, p.actor, lr=jnp.where(warm, hp.actor_lr, 0.0),
                                    weight_decay=hp.actor_weight_decay if cfg.use_weight_decay else 0.0,
                                    max_grad_norm=hp.max_grad_norm if cfg.use_grad_clip else None)
         actor_p = adam_lib.apply_updates(p.actor, updates)
@@ -281,7 +282,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         if cfg.learn_temperature:
             gap = jax.lax.stop_gradient(entropy - hp.target_entropy)
             g_temp = jnp.exp(log_temp) * gap  # d/d log_temp of exp(log_temp) * (entropy - target)
-            t_updates, topt = opt.update(g_temp, topt, log_temp, lr=hp.temp_lr)
+            t_updates, topt = opt.update(g_temp, topt, log_temp, lr=jnp.where(warm, hp.temp_lr, 0.0))
             log_temp = log_temp + t_updates
         state = state._replace(params=p._replace(actor=actor_p), log_temp=log_temp, actor_opt=aopt,
                                temp_opt=topt, actor_step=state.actor_step + 1)

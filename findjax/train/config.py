@@ -43,6 +43,9 @@ class RunConfig:
     seed: int = 0                 # seed of the first; seed i uses fold_in(PRNGKey(seed), i)
     eval_every: int = 0           # online steps between independent evaluations (0: only at start and end)
     eval_rollouts: int = 4        # evaluation episodes per task (the paper: 20); exact oracle judge; 0: no evaluation
+    # after the last chunk: the trained policies on this many fresh layouts per task (0: none), into
+    # final_eval.json; more than the curve's points use, so a seed's final mean has a standard error near a point
+    final_eval_rollouts: int = 0
     init_curriculum_from_eval: bool = True  # the curriculum's histories start from the first evaluation's outcomes
     checkpoint_every: int = 1     # chunks between checkpoints (0: only at the end)
     keep_checkpoints: int = 2
@@ -50,7 +53,7 @@ class RunConfig:
     def __post_init__(self):
         for name in ("chunks", "seeds", "keep_checkpoints"):
             _need(getattr(self, name) >= 1, f"run.{name}", "must be >= 1", getattr(self, name))
-        for name in ("seed", "eval_every", "eval_rollouts", "checkpoint_every"):
+        for name in ("seed", "eval_every", "eval_rollouts", "final_eval_rollouts", "checkpoint_every"):
             _need(getattr(self, name) >= 0, f"run.{name}", "must be >= 0", getattr(self, name))
 
 
@@ -59,19 +62,33 @@ def _need(cond: bool, field: str, what: str, value: Any):
         raise ConfigError(f"{field}: {what}, got {value!r}")
 
 
+# The residual learner's settings of both presets: ResFiT's residual TD3 regime (a fixed exploration std of 0.05,
+# no entropy term, the actor 300x slower than the critic and idle for the first 10k critic updates) on REDQ's
+# ensemble. The REDQ / RLPD defaults of findjax.rl.config (a learned temperature, entropy in the backup, actor at
+# the critic's 3e-4) and faster actors collapsed the base policy on the H100 (fifth session, experiments/RESULTS.md,
+# "Training"): mean success 0.58 -> 0.2-0.33 within 0.2-1.3M online steps; these stayed at the base's level.
+RESIDUAL_LEARNER = dict(fixed_std=0.05, learn_temperature=False, backup_entropy=False)
+RESIDUAL_HPARAMS = dict(actor_lr=1e-6, actor_warmup=10_000, init_temperature=1e-6)
+
 PRESETS: dict[str, dict] = {
-    # finishes on a laptop CPU in minutes (most of it compiling)
+    # finishes on a laptop CPU in minutes (most of it compiling); the actor waits 200 critic updates, not 10k
     "cpu": {
         "run": dict(chunks=6, eval_every=800, eval_rollouts=2),
         "train": dict(num_workspaces=4, chunk_steps=50, min_online=64, online_capacity=20_000,
-                      learner=dict(hidden=(64, 64), batch_size=64, utd=2, actor_every=2)),
+                      learner=dict(hidden=(64, 64), batch_size=64, utd=2, actor_every=2, **RESIDUAL_LEARNER)),
+        "hparams": dict(RESIDUAL_HPARAMS, actor_warmup=200),
     },
-    # one GPU: thousands of workspaces, the paper's learner sizes; 24 evaluation points over the run, 150 rollouts
-    # per task (a seed's 8-task mean then has a standard error of about 1.3 points at p ~ 0.6)
+    # one GPU: 256 workspaces per member, the paper's learner sizes (UTD 20, batch 256, 2 x 256), 40 chunks of 100
+    # vectorised steps = 1.024M online steps per member; 21 evaluation points of 20 rollouts per task (the paper's
+    # count) and a final evaluation of 150 per task (a seed's 8-task mean then has a standard error of about 1.4
+    # points at p ~ 0.6). For the 3 x 5 study (15 members in one program) the H100 figures of the fifth session
+    # (2.0 s per chunk at 4 members, 2.9 s at 8; evaluations 3.5 s / 4.4 s; ~170 s of compiling on a cold cache)
+    # extrapolate to ~10 minutes: run it with --time-budget, which stops early, still evaluates, and resumes.
     "gpu": {
-        "run": dict(chunks=48, eval_every=409_600, eval_rollouts=150, checkpoint_every=8),
-        "train": dict(num_workspaces=2048, chunk_steps=100, min_online=4096, online_capacity=1_000_000,
-                      learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20)),
+        "run": dict(chunks=40, eval_every=51_200, eval_rollouts=20, final_eval_rollouts=150, checkpoint_every=0),
+        "train": dict(num_workspaces=256, chunk_steps=100, min_online=4096, online_capacity=500_000,
+                      learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20, **RESIDUAL_LEARNER)),
+        "hparams": dict(RESIDUAL_HPARAMS),
     },
 }
 
@@ -188,6 +205,7 @@ def _check_hparams(hp: Mapping) -> None:
         "max_grad_norm": (lambda v: v > 0, "must be > 0 (inf: no clipping)"),
         "gate_delta": (lambda v: math.isfinite(v), "must be finite"),
         "target_entropy": (lambda v: math.isfinite(v), "must be finite"),
+        "actor_warmup": (lambda v: v >= 0 and math.isfinite(v), "must be finite and >= 0"),
     }
     for k, (ok, what) in checks.items():
         if k in hp:

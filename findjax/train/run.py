@@ -21,6 +21,7 @@ program, so a 3-variant x 5-seed study is one compiled chunk. Seed i of every va
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -48,6 +49,7 @@ from findjax.train.fused import make_train
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
 INIT_STREAM, CHUNK_STREAM, EVAL_STREAM = 0, 1, 2
+EVAL_SEED = 12345  # keys of the final and the checkpoint evaluations (member i: fold_in(PRNGKey(EVAL_SEED), i))
 
 
 def _stack(trees):
@@ -177,10 +179,18 @@ def run(
     quiet: bool = False,
     trainer: Trainer | None = None,
     stop_after_chunks: int | None = None,
+    deadline: float | None = None,
+    final_reserve_s: float = 0.0,
 ) -> dict:
     """Run (or resume) a training run into the folder ``out``; returns the summary.
 
     ``stop_after_chunks`` stops early after that many chunks of this call (tests); the run stays resumable.
+    ``deadline``: a ``time.monotonic()`` value (the command line sets it from ``--time-budget`` when it starts);
+    no chunk starts that would end, with its evaluation if one is due, later than ``deadline - final_reserve_s``,
+    judged by the last chunk's and evaluation's durations (host work included; so at least two chunks run, the
+    first one's time being mostly its compile). A run stopped so is checkpointed
+    and resumable, and its final evaluation (``run.final_eval_rollouts``) still runs, labelled with the online
+    steps reached (``summary["stopped_by_budget"]``).
     """
     res = resolve_run(preset, overrides)
     rows, hp, lp = members_of(res, variants)
@@ -263,8 +273,18 @@ def run(
             print(f"eval 0 (base policy): mean success {np.mean([e['mean_success'] for e in last_eval]):.3f}",
                   flush=True)
 
-    rec_last, done_here = [], 0
+    rec_last, done_here, stopped_by_budget = [], 0, False
+    last_chunk_s = last_eval_s = 0.0
     for c in range(start_chunk, rc.chunks):
+        if deadline is not None and done_here > 1:  # the first chunk's time includes its compile
+            online_next = (c + 1) * W * cfg.chunk_steps
+            due_next = rc.eval_every > 0 and online_next // rc.eval_every > (c * W * cfg.chunk_steps) // rc.eval_every
+            need = last_chunk_s + (last_eval_s if due_next or c + 1 == rc.chunks else 0.0)
+            if time.monotonic() + need > deadline - final_reserve_s:
+                stopped_by_budget = True
+                if not (rc.checkpoint_every and c % rc.checkpoint_every == 0):  # else just saved at chunk c
+                    ckpts.save(c, {"state": state}, {"chunk": c, "windows": windows, "evals": evals_done})
+                break
         tc = time.perf_counter()
         state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
         # one transfer per chunk: the chunk's metrics and the counters the log reads
@@ -301,8 +321,11 @@ def run(
         prev = c * W * cfg.chunk_steps
         due = rc.eval_every > 0 and online // rc.eval_every > prev // rc.eval_every
         if due or c + 1 == rc.chunks:
+            te = time.perf_counter()
             _, last_eval = do_eval(state, evals_done, online)
             evals_done += 1
+            last_eval_s = time.perf_counter() - te
+        last_chunk_s = time.perf_counter() - tc - (last_eval_s if due or c + 1 == rc.chunks else 0.0)
         if not quiet:
             rs = [r["rolling_success"] for r in rec_last if r["rolling_success"] is not None]
             ev = (f"  eval {np.mean([e['mean_success'] for e in last_eval]):.3f}"
@@ -317,15 +340,45 @@ def run(
             break
     metrics_log.close()
     evals_log.close()
-    summary = {"run": str(outdir), "chunks_done": start_chunk + done_here, "members": rows,
-               "last_metrics": rec_last, "last_eval": last_eval,
+    final_eval = None
+    chunks_done = start_chunk + done_here
+    if (chunks_done == rc.chunks or stopped_by_budget) and rc.final_eval_rollouts > 0 and done_here > 0:
+        t0 = time.perf_counter()
+        same = tr if rc.final_eval_rollouts == rc.eval_rollouts else None  # the run's evaluator has that size
+        members = evaluate_members(res, rows, hp, state.learner.params, rc.final_eval_rollouts, trainer=same)
+        final_eval = {"rollouts_per_task": rc.final_eval_rollouts, "seed": EVAL_SEED,
+                      "online_steps": chunks_done * W * cfg.chunk_steps, "chunks_done": chunks_done,
+                      "chunks_planned": rc.chunks, "eval_s": round(time.perf_counter() - t0, 1),
+                      "members": members}
+        atomic_write_text(outdir / "final_eval.json", json.dumps(final_eval, indent=1))
+        if not quiet:
+            print(f"final evaluation ({rc.final_eval_rollouts} per task, {final_eval['eval_s']} s): mean success "
+                  f"{np.mean([m['mean_success'] for m in members]):.3f}", flush=True)
+    summary = {"run": str(outdir), "chunks_done": chunks_done, "stopped_by_budget": stopped_by_budget,
+               "members": rows, "last_metrics": rec_last, "last_eval": last_eval, "final_eval": final_eval,
                "wall_s_this_process": round(time.perf_counter() - t_start, 1), "conventions": conventions}
     atomic_write_text(outdir / "summary.json", json.dumps(summary, indent=1))
     summary["state"] = state
     return summary
 
 
-def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | None = None, seed: int = 12345,
+def evaluate_members(res: Resolved, rows: list[dict], hp: Hparams, params, rollouts: int, seed: int = EVAL_SEED,
+                     trainer: Trainer | None = None) -> list[dict]:
+    """Independent evaluation of every member's policy ``params`` (stacked over members): per-task and mean oracle
+    success over ``rollouts`` fresh-layout episodes per task, keys from ``seed`` (member i: ``fold_in(seed, i)``).
+    Compiles its own evaluator unless ``trainer`` (built with that many rollouts) is given."""
+    if trainer is None:
+        res = res._replace(run=dataclasses.replace(res.run, eval_rollouts=int(rollouts)))
+        trainer = Trainer(res, len(rows))
+    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
+    r = trainer.evaluate(ev_keys, params, hp)
+    rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
+    return [{**row, "mean_success": float(rates[i].mean()),
+             "success": {NAMES[t]: float(rates[i][t]) for t in range(8)},
+             "episodes": {NAMES[t]: int(counts[i][t]) for t in range(8)}} for i, row in enumerate(rows)]
+
+
+def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | None = None, seed: int = EVAL_SEED,
                         trainer: Trainer | None = None) -> dict:
     """Independent evaluation of a run folder's checkpoint: per member, per-task and mean oracle success over
     ``rollouts`` fresh-layout episodes per task (default: the run's ``eval_rollouts``), keys from ``seed``."""
@@ -343,14 +396,7 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     keys = _member_keys(res.run.seed, rows)
     like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp)}
     restored = CheckpointManager(p / "checkpoints", keep=None).restore(step, like=like)
-    params = restored.tree["state"].learner.params
-    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
-    r = tr.evaluate(ev_keys, params, hp)
-    rates, _ = task_rates(r.success, r.feasible)  # [S, 8]
-    out = {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
-           "seed": seed, "members": []}
-    for i, row in enumerate(rows):
-        rate = rates[i]
-        out["members"].append({**row, "mean_success": float(rate.mean()),
-                               "success": {NAMES[t]: float(rate[t]) for t in range(8)}})
-    return out
+    members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
+                               trainer=tr)
+    return {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
+            "seed": seed, "members": [{k: m[k] for k in m if k != "episodes"} for m in members]}

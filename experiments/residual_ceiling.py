@@ -1,0 +1,108 @@
+"""What a residual could reach: the default base policy with its errors cancelled by an oracle, per task.
+
+    python experiments/residual_ceiling.py --tasks 0,1,2,3,4,5,6,7 --batch 16 --repeats 2
+
+For each task, fresh layouts where it is feasible (``agent.evaluate.TASK_LAYOUTS``), judged by the exact oracle at
+the end of the episode (the policy's done or the task's time limit), three rows on the same layouts and keys:
+
+- ``base``: the default base policy (``policy.base``), as the training starts from;
+- ``offset cancelled``: every executed position is the base's minus this episode's offset (systematic bias +
+  jitter): the best a position-only residual can do; noise and the premature release stay;
+- ``offset cancelled, no early release``: also without the premature release (a residual would need the whole
+  gripper range to undo it; the default residual moves the gripper command by at most 0.05).
+
+The corrected rows tell the base policy what was executed (``BaseState.executed``), as the training loop does, so
+its waypoints count as reached where the arm reached the corrected command. Runs one task's episodes at a time on
+CPU (batches above ~32 workspaces stalled XLA:CPU on 2 cores); ``--repeats`` reuses the compiled program.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import findjax  # noqa: F401  (CPU XLA flags before jax starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from findjax.agent import feasibility as F
+from findjax.agent import judge as J
+from findjax.agent.evaluate import TASK_LAYOUTS
+from findjax.agent.loop import TIME_LIMIT
+from findjax.policy.base import Imperfection, make_base_policy
+from findjax.sim.layouts import sample_layout
+from findjax.sim.workspace import Workspace
+from findjax.tasks import NAMES
+
+ROWS = (("base", Imperfection(), 0.0), ("offset cancelled", Imperfection(), 1.0),
+        ("offset cancelled, no early release", Imperfection(early_release=(0.0,) * 8), 1.0))
+
+
+def make_run(ws: Workspace, task: int, n: int, imp: Imperfection):
+    """``run(key, cancel) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1] scales the oracle's
+    correction (traced: one program for both)."""
+    reset, act = make_base_policy(imp)
+    T = TIME_LIMIT[task]
+
+    def run(key, cancel):
+        k_lay, k_pol, k_run = jax.random.split(key, 3)
+        lay = jax.vmap(lambda k: sample_layout(k, TASK_LAYOUTS[task]))(jax.random.split(k_lay, n))
+        sim = jax.vmap(ws.init)(lay)
+        z0 = jax.vmap(ws.scene_state)(sim)
+        tasks = jnp.full(n, task, jnp.int32)
+        st = jax.vmap(reset)(jax.random.split(k_pol, n), tasks, z0)
+
+        def body(c, k):
+            sim, st, ended, length = c
+            z = jax.vmap(ws.scene_state)(sim)
+            proposed, st2 = jax.vmap(act)(st, z, jax.random.split(k, n))
+            a = proposed.at[:, :3].add(-cancel * st.offset)
+            st2 = st2.executed(proposed, a)
+            a = jnp.where(ended[:, None], sim.last_action, a)  # a finished episode holds its last action
+            st2 = jax.tree.map(lambda x, y: jnp.where(ended.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), st, st2)
+            sim = jax.vmap(ws.step)(sim, a)
+            length = jnp.where(ended, length, length + 1)
+            return (sim, st2, ended | st2.expert.done | (length >= T), length), None
+
+        init = (sim, st, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
+        (sim, st, _, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, T))
+        z1 = jax.vmap(ws.scene_state)(sim)
+        return J.judge(z0, z1, tasks), F.feasibility(z0)[:, task], length
+
+    return jax.jit(run)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="0,1,2,3,4,5,6,7", help="task ids or names, comma-separated")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--out", default=None, help="JSON with the table")
+    a = p.parse_args(argv)
+    tasks = [NAMES.index(t) if t in NAMES else int(t) for t in a.tasks.split(",")]
+    ws = Workspace()
+    table = []
+    for task in tasks:
+        for name, imp, cancel in ROWS:
+            run = make_run(ws, task, a.batch, imp)
+            t0 = time.perf_counter()
+            succ, lens = [], []
+            for r in range(a.repeats):
+                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel))
+                succ.append(np.asarray(s)[np.asarray(f)])
+                lens.append(np.asarray(n))
+            s, n = np.concatenate(succ), np.concatenate(lens)
+            row = {"task": NAMES[task], "row": name, "success": float(s.mean()), "episodes": int(s.size),
+                   "mean_length": float(n.mean())}
+            table.append(row)
+            print(f"{NAMES[task]:18s} {name:36s} {row['success']:.3f} ({s.size} episodes, mean length "
+                  f"{row['mean_length']:.0f}; {time.perf_counter() - t0:.0f} s)", flush=True)
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(table, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
