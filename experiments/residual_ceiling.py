@@ -84,8 +84,11 @@ def main(argv=None) -> int:
     ws = Workspace()
     table = []
     for task in tasks:
+        runs = {}  # rows with the same imperfection share one compiled program (``cancel`` is traced)
         for name, imp, cancel in ROWS:
-            run = make_run(ws, task, a.batch, imp)
+            if imp not in runs:
+                runs[imp] = make_run(ws, task, a.batch, imp)
+            run = runs[imp]
             t0 = time.perf_counter()
             succ, lens = [], []
             for r in range(a.repeats):
