@@ -3,6 +3,7 @@
     python experiments/study.py ablation    --preset gpu --seeds 5 --out runs/ablation   # Fig. 2a-c, Table 1
     python experiments/study.py judge       --preset gpu --seeds 5 --out runs/judge      # judge accuracy
     python experiments/study.py feasibility --preset gpu --seeds 5 --out runs/feasibility
+    python experiments/study.py ablation ... --time-budget 540 --final-reserve 110   # fit a 10-minute command
     python experiments/study.py ablation ... --resume        # continue a study cut by a time limit
 
 Studies (variants x seeds run as members of one program, on paired seeds):
@@ -52,7 +53,9 @@ def final_eval_table(rec: dict) -> list[dict]:
     by: dict[str, list[float]] = {}
     for m in rec["members"]:
         by.setdefault(m["variant"], []).append(m["mean_success"])
-    ci = lambda x: _t95(len(x) - 1) * float(np.std(x, ddof=1)) / math.sqrt(len(x)) if len(x) > 1 else math.nan  # noqa: E731
+    def ci(x):
+        return _t95(len(x) - 1) * float(np.std(x, ddof=1)) / math.sqrt(len(x)) if len(x) > 1 else math.nan
+
     return [{"variant": v, "seeds": len(x), "mean": float(np.mean(x)), "ci95": ci(x),
              "per_seed": [round(float(y), 4) for y in x]} for v, x in by.items()]
 
@@ -83,8 +86,8 @@ def write_results(out: pathlib.Path, study: str, figures: bool = True) -> dict:
         res["final_eval"] = final_eval_table(fe)
         res["final_eval_rollouts"] = fe["rollouts_per_task"]
         lines += ["", f"Final evaluation of the trained policies at {fe['online_steps']} online steps per member, "
-                  f"{fe['rollouts_per_task']} fresh layouts per task and seed (final_eval.json):", "", "| variant | seeds | mean | 95% interval | per seed |",
-                  "|---|---:|---:|---:|---|"]
+                  f"{fe['rollouts_per_task']} fresh layouts per task and seed (final_eval.json):", "",
+                  "| variant | seeds | mean | 95% interval | per seed |", "|---|---:|---:|---:|---|"]
         lines += [f"| {r['variant']} | {r['seeds']} | {r['mean']:.3f} | +- {r['ci95']:.3f} | "
                   f"{', '.join(f'{x:.3f}' for x in r['per_seed'])} |" for r in res["final_eval"]]
     (out / "results.json").write_text(json.dumps(res, indent=1))
@@ -108,7 +111,7 @@ def main(argv=None) -> int:
                         "(the final evaluation still runs; the run stays resumable)")
     p.add_argument("--final-reserve", type=float, default=0.0, help="seconds kept for the final evaluation")
     p.add_argument("--report", action="store_true",
-                   help="only (re)write results and figures from the finished run in --out (e.g. one fetched from a GPU)")
+                   help="only (re)write results and figures from the run in --out (e.g. one fetched from a GPU)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNGs (e.g. where matplotlib is missing)")
     p.add_argument("--stop-after-chunks", type=int, default=None,
                    help="stop this process after that many chunks (to fit a time limit); --resume continues")
