@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--min-heads", type=int, default=2, help="heads in the target's minimum (REDQ: 2 of 10)")
     p.add_argument("--updates", type=int, default=10_000, help="critic updates (a multiple of 10)")
     p.add_argument("--transitions", type=int, default=20_000)
+    p.add_argument("--tau", type=float, default=0.005, help="Polyak rate of the target critic (REDQ / RLPD: 0.005)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     T, N = a.horizon, a.transitions
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
                                obs_dim=T, proprio_dim=0, lang_dim=0, hidden=(64, 64), num_q=10,
                                num_min_q=a.min_heads, utd=10, actor_every=10, batch_size=256, fixed_std=0.05,
                                learn_temperature=False, backup_entropy=False)
-    hp = config.default_hparams(cfg, init_temperature=1e-6, actor_lr=1e-9)
+    hp = config.default_hparams(cfg, init_temperature=1e-6, actor_lr=1e-9, tau=a.tau)
     learner = redq.make_learner(cfg)
 
     k = jax.random.split(jax.random.PRNGKey(a.seed), 4)
