@@ -21,11 +21,11 @@ def expert_eval(sim):
     return jax.jit(make_evaluator(sim.ws, reset, act, EPISODES))(jax.random.PRNGKey(1))
 
 
-# Measured below the 95 % bar on an H100 (experiments/RESULTS.md, 4096 fresh layouts): stack 94.5 % and unhang
-# 86.3 %; unhang since measured at 97.9 % on 48 CPU layouts, not yet at scale. 3 layouts pass or fail by chance (and
-# flip with any change to the compiled program). Not strict: a pass is no news.
-KNOWN_BELOW_BAR = {2: "stack expert 94.5 % on 4096 (below the 95 % bar; open work in the agentic-loop issue)",
-                   7: "unhang expert 86.3 % on 4096 before its in-loop fixes; not re-measured at scale"}
+# Measured below the 95 % bar on an H100 (experiments/RESULTS.md, 4096 fresh layouts, fifth session): stack 94.6 %
+# and unhang 90.8 %. 3 layouts pass or fail by chance (and flip with any change to the compiled program). Not strict:
+# a pass is no news.
+KNOWN_BELOW_BAR = {2: "stack expert 94.6 % on 4096 (below the 95 % bar; open work in the agentic-loop issue)",
+                   7: "unhang expert 90.8 % on 4096 (below the 95 % bar; open work in the agentic-loop issue)"}
 
 
 @pytest.mark.parametrize("task", range(8))

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import jax
-import pytest
 import numpy as np
+import pytest
 
 from findjax.agent.evaluate import sample_task_layouts
 from findjax.policy import scripted as S
