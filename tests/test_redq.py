@@ -248,6 +248,51 @@ def test_actor_waits_for_its_warmup_then_moves(fx):
                for x, y in zip(jax.tree.leaves(s1.params.actor), jax.tree.leaves(s2.params.actor)))
 
 
+def test_bc_term_pulls_the_residual_to_the_demonstrated_action(fx):
+    """``hparams.bc_weight`` (TD3+BC): with a reward that says nothing (always 0), the residual still learns to
+    cancel the base's bias from the demonstrations' actions; at weight 0 the actor loss has no such term."""
+    s = jax.random.randint(jax.random.PRNGKey(4), (256,), 0, NS)
+    obs, base = jax.nn.one_hot(s, NS), A_STAR[s] + BIAS
+    demos = filled(fx, one_step(obs, base, A_STAR[s], jnp.zeros(256)))
+    hp = config.default_hparams(CFG, residual_scale=0.5, bc_weight=10.0, actor_lr=1e-2, offline_fraction=1.0)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    batch = replay.sample(demos, jax.random.PRNGKey(5), 64)
+    k = jax.random.PRNGKey(6)
+    l1, aux = fx.learner.actor_loss(state.params, state.log_temp, batch, k, hp)
+    l0, _ = fx.learner.actor_loss(state.params, state.log_temp, batch, k, hp._replace(bc_weight=jnp.float32(0)))
+    # zero mean residual at init: the distance is the bias in units of the largest correction (0.5 * delta_range
+    # 1.0), blurred by the sampled exploration (std 0.05)
+    np.testing.assert_allclose(float(aux["bc"]), float(np.mean(np.square(BIAS / 0.5))), rtol=0.05)
+    np.testing.assert_allclose(float(l1 - l0), 10.0 * float(aux["bc"]), rtol=1e-3)
+    # only the offline rows count: at an offline fraction of 0.25 a quarter of the batch carries the term
+    l_q, _ = fx.learner.actor_loss(state.params, state.log_temp, batch, k, hp._replace(offline_fraction=jnp.float32(.25)))
+    np.testing.assert_allclose(float(l_q - l0), 0.25 * 10.0 * float(np.mean(
+        np.square((np.asarray(batch.base_action) - np.asarray(batch.action)) / 0.5), -1)[:16].mean()), rtol=0.1)
+    state, _ = train(fx, state, demos, replay.init(fx.spec, 1), jax.random.PRNGKey(7), hp, 100)
+    eval_obs, eval_base = jax.nn.one_hot(jnp.arange(NS), NS), A_STAR + BIAS
+    _, info = fx.act(state.params, eval_obs, None, None, eval_base, jax.random.PRNGKey(0),
+                     hp._replace(gate_on=jnp.float32(0)), False)
+    err = np.abs(np.asarray(info.a_comb) - np.asarray(A_STAR))
+    assert err.max() < 0.1 * float(np.abs(BIAS).min()), err
+
+
+def test_explore_scale_widens_only_the_collection_noise(fx):
+    """``hparams.explore_scale`` multiplies the std of the residual sampled while collecting (traced: one program
+    for any scale); the deterministic action does not move."""
+    hp = config.default_hparams(CFG, gate_on=0.0, residual_scale=1.0)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    obs, base = jnp.tile(jax.nn.one_hot(jnp.arange(NS), NS), (512, 1)), jnp.zeros((512 * NS, 2))
+    spread = {}
+    for scale in (1.0, 4.0):
+        h = hp._replace(explore_scale=jnp.float32(scale))
+        a, _ = fx.act(state.params, obs, None, None, base, jax.random.PRNGKey(1), h, True)
+        spread[scale] = float(np.std(np.asarray(a)))
+        a_det, _ = fx.act(state.params, obs, None, None, base, jax.random.PRNGKey(1), h, False)
+        np.testing.assert_array_equal(np.asarray(a_det), np.asarray(base))
+    assert spread[1.0] == pytest.approx(0.05, rel=0.1)  # the actor's initial std (pre-tanh), at residual scale 1
+    assert 3.6 < spread[4.0] / spread[1.0] < 4.05
+
+
 def test_presampled_batches_path(fx):
     """update(state, Transition[utd, B], ...) runs the same algorithm on given minibatches."""
     hp = config.default_hparams(CFG)

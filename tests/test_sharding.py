@@ -35,7 +35,8 @@ def _learner_check(S, jax, jnp):
     cfg = rc.LearnerConfig(action_space=rc.box_space((-1.0,) * A, (1.0,) * A), encoder="identity", obs_dim=OBS,
                            proprio_dim=0, lang_dim=0, hidden=(16, 16), num_q=4, num_min_q=2, batch_size=B, utd=4,
                            actor_every=2, use_grad_clip=True)
-    hp = rc.default_hparams(cfg, max_grad_norm=1.0)
+    # every row a demonstration row (offline fraction 1), so the BC term's rows are the same on 1 and 4 devices
+    hp = rc.default_hparams(cfg, max_grad_norm=1.0, bc_weight=0.5, offline_fraction=1.0)
     k = jax.random.split(jax.random.PRNGKey(0), 8)
     U = cfg.utd
     z = jnp.zeros((U, B, 0))

@@ -17,8 +17,9 @@ TINY = [
     "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=800", "run.checkpoint_every=1",
     "train.num_workspaces=4", "train.chunk_steps=100", "train.min_online=64",
     "train.learner.hidden=[32,32]", "train.learner.batch_size=32", "train.learner.utd=2",
-    "train.learner.actor_every=2",
+    "train.learner.actor_every=2", "train.offline_capacity=4096",
 ]
+# (an offline buffer of one size for every run here, with demonstrations or without: one chunk program)
 
 
 # the resume test's killed process runs without the independent evaluation: it traces only the chunk
@@ -180,6 +181,38 @@ def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
     assert s2["chunks_done"] == 3 and not s2["stopped_by_budget"]
     assert [r["chunk"] for r in _records(out / "metrics.jsonl")] == [0, 1, 2]
     assert json.loads((out / "final_eval.json").read_text())["online_steps"] == 1200
+
+
+def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, tmp_path):
+    """``run.demos_per_task``: scripted-expert demonstrations recorded at the start, their base actions relabelled
+    by the run's base policy at the demonstrator's phase, in every member's offline buffer; the actor's BC term
+    reads them; a resumed run gets the buffer back from its checkpoint without recording again."""
+    from findjax.policy import demos as D
+    from findjax.train import run
+
+    over = TINY + ["run.demos_per_task=1", "run.eval_rollouts=0", "run.eval_every=0", "hparams.bc_weight=1"]
+    with pytest.raises(ConfigError, match="run.demos"):
+        run.run("cpu", over + [f"run.demos=\"{tmp_path / 'nothing'}\""], out=str(tmp_path / "bad"), quiet=True,
+                trainer=trainer)
+    out = tmp_path / "demos"
+    s1 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, stop_after_chunks=1)
+    info = json.loads((out / "demos.json").read_text())
+    assert info["episodes"] == 8 and info["capacity"] == 4096 and 8 * 50 < info["transitions"] <= 4096
+    assert [r["episodes"] for r in info["per_task"]] == [1] * 8
+    off = s1["state"].offline
+    n = info["transitions"]
+    assert int(off.size[0]) == n and int(off.refused[0]) == 0
+    base, act = np.asarray(off.data.base_action[0, :n]), np.asarray(off.data.action[0, :n])
+    # relabelled by the imperfect base at the expert's phase: apart by its few-cm offsets, not by whole waypoints
+    gap = np.linalg.norm(base[:, :3] - act[:, :3], axis=-1)
+    assert 0.002 < np.median(gap) < 0.04, np.median(gap)
+    traces = D._TRACES["record"]
+    s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
+    assert D._TRACES["record"] == traces, "resuming recorded the demonstrations again"
+    assert s2["chunks_done"] == 3 and int(s2["state"].offline.size[0]) == n
+    np.testing.assert_array_equal(np.asarray(s2["state"].offline.data.action[0, :n]), act)
+    bc = [r["learner/bc"] for r in _records(out / "metrics.jsonl") if r.get("learner/bc") is not None]
+    assert bc and np.all(np.isfinite(bc)) and max(bc) > 0
 
 
 def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):

@@ -57,6 +57,12 @@ class BaseState(NamedTuple):
         """See ``ExpertState.executed``: waypoints count as reached against the executed command."""
         return self._replace(expert=self.expert.executed(proposed, executed))
 
+    def in_phase_with(self, other: "BaseState") -> "BaseState":
+        """This policy at ``other``'s place in the task (its plan's waypoint, hold and rest counters), keeping this
+        episode's own errors (offset, early release). Relabelling demonstrations of the scripted expert uses it:
+        the base action at a recorded step is what this policy commands at the phase the demonstrator was in."""
+        return self._replace(expert=other.expert)
+
 
 def _bias_dirs(seed: int) -> jax.Array:
     """[8, 3] one fixed horizontal direction per task (the policy's systematic error)."""

@@ -37,8 +37,16 @@ Storage (:func:`save_demos` / :func:`load_demos`): ``findjax.io.lerobot`` at 50 
 
 Relabelling (:func:`relabel_base_actions`, :func:`relabel_and_fill`): for every episode the base policy (a state
 machine) is reset on the episode's first z with the episode's task, then fed the recorded z sequence step by step;
-its actions are the base actions. All episodes go through one jitted program (episodes vmapped in fixed-size
-chunks, time scanned over a fixed padded length), not a Python loop over steps. Randomness of the base policy
+its actions are the base actions. A stateful base must be kept at the demonstration's phase, or it waits out each
+waypoint's time cap at its own offset target and runs whole waypoints behind the demonstrator. The scripted base
+(``BaseState.in_phase_with``) is stepped at the phase of the scripted expert replayed on the same states, so a
+base action differs from the demonstrated one by this episode's errors only (offset, early release, noise); any
+other policy state with ``executed(proposed, executed)`` is told the recorded action as the one executed, as the
+training loop does after a residual acts. On 16 CPU demonstrations (2 per task) the mean squared difference in
+units of the default residual's largest correction was 95 with no phase keeping, 13 with ``executed`` and 0.9
+in phase (then only the early releases leave the gripper commands apart, on 2 % of the steps).
+All episodes go through one jitted program (episodes vmapped in fixed-size chunks, time scanned over a fixed padded
+length), not a Python loop over steps. Randomness of the base policy
 (per-episode jitter and early release drawn at reset, action noise per step) comes from a per-episode key
 ``fold_in(key, episode_number)``, so relabelling is deterministic; ``Imperfection.perfect()`` has none (its
 relabelled actions equal the expert's recorded actions), and ``Imperfection(noise_m=0.0)`` drops only the action
@@ -401,21 +409,32 @@ def _relabel_program(policy, chunk: int, t_pad: int):
         return _PROGRAMS[key]
     reset, act = policy
 
-    def one(z, task, k):
+    ex_reset, ex_act = default_policy()
+
+    def one(z, a_rec, task, k):
         k_reset, k_act = jax.random.split(k)
         st = reset(k_reset, task, z[0])
+        phased = hasattr(st, "in_phase_with")  # the scripted base: follow the scripted demonstrator's phase
+        ex = ex_reset(k_reset, task, z[0]) if phased else None
 
-        def body(st, inp):
-            zt, kt = inp
-            a, st = act(st, zt, kt)
-            return st, a
+        def body(carry, inp):
+            st, ex = carry
+            zt, at, kt = inp
+            if phased:
+                a, st = act(st.in_phase_with(ex), zt, kt)
+                _, ex = ex_act(ex, zt, kt)
+            else:
+                a, st = act(st, zt, kt)
+                if hasattr(st, "executed"):  # the demonstrator's command was executed, not the base's proposal
+                    st = st.executed(a, at)
+            return (st, ex), a
 
-        _, a = jax.lax.scan(body, st, (z, jax.random.split(k_act, t_pad)))
+        _, a = jax.lax.scan(body, (st, ex), (z, a_rec, jax.random.split(k_act, t_pad)))
         return a
 
-    def run(z, task, keys):  # [C, T_pad, Z], [C], [C, 2]
+    def run(z, a_rec, task, keys):  # [C, T_pad, Z], [C, T_pad, A], [C], [C, 2]
         _TRACES["relabel"] += 1
-        return jax.vmap(one)(z, task, keys)
+        return jax.vmap(one)(z, a_rec, task, keys)
 
     _PROGRAMS[key] = jax.jit(run)
     return _PROGRAMS[key]
@@ -439,17 +458,19 @@ def relabel_base_actions(episodes: Sequence[dict], base_policy: tuple[Callable, 
     for c0 in range(0, len(episodes), C):
         idx = list(range(c0, min(c0 + C, len(episodes))))
         z = np.zeros((C, t_pad, L.Z_SIZE), np.float32)
+        a_rec = np.zeros((C, t_pad, ACT_DIM), np.float32)
         task = np.zeros(C, np.int32)
         ks = np.zeros((C,) + keys.shape[1:], keys.dtype)
         for j, i in enumerate(idx):
             zi = np.asarray(episodes[i]["observation.state"], np.float32)
-            z[j, :len(zi)] = zi
-            z[j, len(zi):] = zi[-1]  # padding: hold the last state (outputs there are ignored)
+            ai = np.asarray(episodes[i]["action"], np.float32)
+            z[j, :len(zi)], a_rec[j, :len(ai)] = zi, ai
+            z[j, len(zi):], a_rec[j, len(ai):] = zi[-1], ai[-1]  # padding: hold the last frame (outputs ignored)
             task[j] = task_id(episodes[i]["task"])
             ks[j] = keys[i]
         for j in range(len(idx), C):  # unused rows of the last chunk: copies of its first episode
-            z[j], task[j], ks[j] = z[0], task[0], ks[0]
-        a = np.asarray(prog(jnp.asarray(z), jnp.asarray(task), jnp.asarray(ks)))
+            z[j], a_rec[j], task[j], ks[j] = z[0], a_rec[0], task[0], ks[0]
+        a = np.asarray(prog(jnp.asarray(z), jnp.asarray(a_rec), jnp.asarray(task), jnp.asarray(ks)))
         out += [a[j, :lens[i]].astype(np.float32) for j, i in enumerate(idx)]
     return out
 

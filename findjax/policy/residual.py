@@ -48,7 +48,7 @@ def make_residual_policy(learner: Learner) -> ResidualPolicy:
         a_base = jnp.asarray(a_base, jnp.float32)
         x = learner.features(params.encoder, params.lang, obs, proprio, task, None)
         mean, log_std = learner.actor_dist(params.actor, x, a_base)
-        u_sample, _ = tanh_gaussian_sample(mean, log_std, key)
+        u_sample, _ = tanh_gaussian_sample(mean, log_std + jnp.log(hparams.explore_scale), key)
         explore = jnp.asarray(explore, bool)
         u = jnp.where(explore[..., None] if explore.ndim else explore, u_sample, jnp.tanh(mean))
         a_comb = learner.combine(a_base, u, hparams.residual_scale)

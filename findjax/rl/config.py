@@ -188,6 +188,10 @@ class Hparams(NamedTuple):
     max_grad_norm: jnp.ndarray      # used where LearnerConfig.use_grad_clip; inf = no clipping
     init_temperature: jnp.ndarray   # read by ``init`` only (so a sweep can vmap it too)
     actor_warmup: jnp.ndarray       # critic updates before the actor (and temperature) start to move
+    explore_scale: jnp.ndarray      # multiplies the actor's std (fixed or learned) for the residual sampled while
+                                    # collecting; 1: as configured (the actor loss and the target use the std itself)
+    bc_weight: jnp.ndarray          # TD3+BC term in the actor loss: weight of the squared distance, in residual
+                                    # units, from the demonstrated action on the batch's offline rows; 0: off
 
 
 def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
@@ -197,7 +201,7 @@ def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
         critic_lr=3e-4, actor_lr=3e-4, temp_lr=3e-4, gamma=0.99, tau=0.005,
         target_entropy=-0.5 * cfg.act_dim, residual_scale=0.1, gate_delta=0.0, gate_on=1.0,
         offline_fraction=0.5, critic_weight_decay=0.0, actor_weight_decay=0.0, max_grad_norm=float("inf"),
-        init_temperature=0.01, actor_warmup=0.0,
+        init_temperature=0.01, actor_warmup=0.0, explore_scale=1.0, bc_weight=0.0,
     )
     unknown = set(overrides) - set(values)
     if unknown:
@@ -216,6 +220,10 @@ SOURCES = {
     "batch_size": "REDQ / RLPD: 256",
     "critic_lr/actor_lr/temp_lr": "REDQ / RLPD: 3e-4, Adam",
     "actor_warmup": "ResFiT: 10k critic-only updates before the actor trains (default 0 here, as REDQ / RLPD)",
+    "explore_scale": "findjax: 1 (the configured std, ResFiT's 0.05); traced so a sweep can widen the collection "
+                     "noise without a new program",
+    "bc_weight": "TD3+BC (Fujimoto & Gu 2021): a behaviour-cloning term beside the actor's Q; default 0 (off), "
+                 "as REDQ, RLPD, ResFiT and FIND train the actor on Q alone",
     "gamma": "REDQ / RLPD: 0.99",
     "tau": "REDQ / RLPD: Polyak 0.005",
     "target_entropy": "RLPD: -|A| / 2 (REDQ and SAC use -|A|)",

@@ -185,6 +185,8 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
     def combine(a_base, u, residual_scale):
         return combine_actions(space, a_base, u, residual_scale)
 
+    delta_range = jnp.asarray(space.delta_range, jnp.float32)
+
     def init(key, hparams: Hparams | None = None):
         hp = default_hparams(cfg) if hparams is None else hparams
         k_actor, k_critic, k_enc, k_lang = jax.random.split(key, 4)
@@ -258,8 +260,18 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         a = combine(batch.base_action, u, hp.residual_scale)
         q = jnp.mean(critic_net.apply(jax.lax.stop_gradient(params.critic), x, a), axis=0)
         temp = jax.lax.stop_gradient(jnp.exp(log_temp))
-        loss = jnp.mean(temp * logp - q)
-        return loss, {"log_prob": logp, "q_pi": q, "residual_abs": jnp.mean(jnp.abs(a - batch.base_action))}
+        # TD3+BC on the demonstration rows: the squared distance to the demonstrated action, in units of the
+        # largest correction per dimension. Those rows are the batch's first round(offline_fraction * B)
+        # (replay.sample_mixed's layout; the caller passes the fraction it sampled with). Sharded, B is a device's
+        # share, sampled on that device in the same layout (a pre-sampled global batch split over devices is
+        # read share by share)
+        unit = hp.residual_scale * delta_range + 1e-6
+        bc = jnp.mean(jnp.square((a - batch.action) / unit), axis=-1)
+        n = bc.shape[0]
+        demo = (jnp.arange(n) < jnp.round(hp.offline_fraction * n)).astype(bc.dtype)
+        loss = jnp.mean(temp * logp - q + hp.bc_weight * demo * bc)
+        return loss, {"log_prob": logp, "q_pi": q, "residual_abs": jnp.mean(jnp.abs(a - batch.base_action)),
+                      "bc": jnp.sum(demo * bc) / jnp.maximum(jnp.sum(demo), 1.0)}
 
     def actor_step(state, batch, key, hp):
         return _actor_step(state, batch, jax.random.split(key), hp)
@@ -287,7 +299,8 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         state = state._replace(params=p._replace(actor=actor_p), log_temp=log_temp, actor_opt=aopt,
                                temp_opt=topt, actor_step=state.actor_step + 1)
         metrics = {"actor_loss": _mean(loss), "entropy": entropy, "temperature": jnp.exp(log_temp),
-                   "q_pi": _mean(jnp.mean(aux["q_pi"])), "residual_abs": _mean(aux["residual_abs"])}
+                   "q_pi": _mean(jnp.mean(aux["q_pi"])), "residual_abs": _mean(aux["residual_abs"]),
+                   "bc": _mean(jnp.mean(aux["bc"]))}
         return state, metrics
 
     # ---- one update call: utd critic steps, an actor step after every actor_every ---------------------------------

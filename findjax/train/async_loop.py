@@ -155,8 +155,8 @@ class LearnerSide:
         learner = self.learner
 
         def update(state, offline, online, key, hp):
-            frac = jnp.where(offline.size > 0, hp.offline_fraction, 0.0)
-            return learner.update(state, R.make_batch_fn(offline, online, batch_size, frac), key, hp)
+            hp = hp._replace(offline_fraction=jnp.where(offline.size > 0, hp.offline_fraction, 0.0))
+            return learner.update(state, R.make_batch_fn(offline, online, batch_size, hp.offline_fraction), key, hp)
 
         self._update = jax.jit(update)
 

@@ -49,11 +49,18 @@ class RunConfig:
     init_curriculum_from_eval: bool = True  # the curriculum's histories start from the first evaluation's outcomes
     checkpoint_every: int = 1     # chunks between checkpoints (0: only at the end)
     keep_checkpoints: int = 2
+    # demonstrations in the offline buffer (each batch's hparams.offline_fraction comes from it; the paper: 50
+    # per task): ``demos`` a LeRobot v3.0 dataset folder (``findjax demos``), else ``demos_per_task`` scripted-expert
+    # episodes per task recorded in the run's simulator at the start (0 and "": none, the buffer stays empty).
+    # Either way the frozen base policy relabels their base actions, as the paper does.
+    demos: str = ""
+    demos_per_task: int = 0
 
     def __post_init__(self):
         for name in ("chunks", "seeds", "keep_checkpoints"):
             _need(getattr(self, name) >= 1, f"run.{name}", "must be >= 1", getattr(self, name))
-        for name in ("seed", "eval_every", "eval_rollouts", "final_eval_rollouts", "checkpoint_every"):
+        for name in ("seed", "eval_every", "eval_rollouts", "final_eval_rollouts", "checkpoint_every",
+                     "demos_per_task"):
             _need(getattr(self, name) >= 0, f"run.{name}", "must be >= 0", getattr(self, name))
 
 
@@ -206,6 +213,8 @@ def _check_hparams(hp: Mapping) -> None:
         "gate_delta": (lambda v: math.isfinite(v), "must be finite"),
         "target_entropy": (lambda v: math.isfinite(v), "must be finite"),
         "actor_warmup": (lambda v: v >= 0 and math.isfinite(v), "must be finite and >= 0"),
+        "explore_scale": (lambda v: v > 0 and math.isfinite(v), "must be finite and > 0"),
+        "bc_weight": (lambda v: v >= 0 and math.isfinite(v), "must be finite and >= 0"),
     }
     for k, (ok, what) in checks.items():
         if k in hp:

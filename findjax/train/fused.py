@@ -131,11 +131,13 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
         # sharded: every device starts updating on the same step (the smallest replay slice decides), or the
         # devices' gradient all-reduce inside the update would wait on a device that skipped it
         ready = (size >= cfg.min_online) & (st.env_steps % cfg.update_every == 0)
-        batch_fn = R.make_batch_fn(st.offline, online, cfg.learner.batch_size,
-                                   jnp.where(st.offline.size > 0, hp.offline_fraction, 0.0))
+        # the fraction sampled from the demonstrations (none while their buffer is empty); the actor's BC term
+        # reads it to find those rows
+        hp_upd = hp._replace(offline_fraction=jnp.where(st.offline.size > 0, hp.offline_fraction, 0.0))
+        batch_fn = R.make_batch_fn(st.offline, online, cfg.learner.batch_size, hp_upd.offline_fraction)
 
         def do_update(ls):
-            ls, m = learner.update(ls, batch_fn, k_upd, hp)
+            ls, m = learner.update(ls, batch_fn, k_upd, hp_upd)
             return ls, jax.tree.map(jnp.mean, m)
 
         empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),

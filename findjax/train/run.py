@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import time
 from typing import Mapping, Sequence
@@ -48,7 +49,7 @@ from findjax.train.config import ConfigError, Resolved, parse_overrides, resolve
 from findjax.train.fused import make_train
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
-INIT_STREAM, CHUNK_STREAM, EVAL_STREAM = 0, 1, 2
+INIT_STREAM, CHUNK_STREAM, EVAL_STREAM, DEMO_STREAM = 0, 1, 2, 3
 EVAL_SEED = 12345  # keys of the final and the checkpoint evaluations (member i: fold_in(PRNGKey(EVAL_SEED), i))
 
 
@@ -105,7 +106,7 @@ class Trainer:
         self.chunk = jax.jit(jax.vmap(chunk), donate_argnums=0)
         learner = make_learner(cfg.learner)
         policy = make_residual_policy(learner)
-        base_reset, base_act = make_base_policy(cfg.imperfection)
+        self.base_policy = base_reset, base_act = make_base_policy(cfg.imperfection)
 
         def action_fn(a_base, z, task, key, params, hp):  # the deterministic residual policy, gate included
             a, _ = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, False)
@@ -170,6 +171,69 @@ def _fold(keys, i: int):
     return jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)
 
 
+def uses_demos(rc) -> bool:
+    return bool(rc.demos) or rc.demos_per_task > 0
+
+
+def prepare_demos(res: Resolved, tr: Trainer, quiet: bool = True) -> tuple[Resolved, object, dict]:
+    """The run's demonstrations as one offline replay buffer: read from ``run.demos`` (LeRobot v3.0) or recorded
+    by the scripted expert (``run.demos_per_task`` per task, keys from ``run.seed``), base actions relabelled by
+    the run's frozen base policy. Returns ``res`` with ``train.offline_capacity`` set (the transitions' count,
+    unless the config asks for a buffer larger than 1 itself: then a ring of that size keeping the newest), the
+    buffer, and a summary (written to the run folder as demos.json)."""
+    from findjax.policy import demos as D
+    from findjax.rl import replay as R
+
+    rc, cfg = res.run, res.train
+    key = jax.random.fold_in(jax.random.PRNGKey(rc.seed), DEMO_STREAM)
+    t0 = time.perf_counter()
+    if rc.demos:
+        path = pathlib.Path(rc.demos)
+        if not (path / "meta" / "info.json").exists():
+            raise ConfigError(f"run.demos: {path} is not a LeRobot v3.0 dataset (no meta/info.json)")
+        episodes, stats = D.load_demos(path), None
+        source = str(path)
+    else:
+        n = rc.demos_per_task
+        N = 8 * max(1, math.ceil(1.15 * n))  # one round at the expert's ~97 % success, a second if needed
+        episodes, stats = D.record_demos(tr.ws, jax.random.fold_in(key, 0), n, num_workspaces=N,
+                                         return_stats=True)
+        source = f"scripted expert, {n} per task"
+    if not episodes:
+        raise ConfigError(f"run.demos: no episodes in {source}")
+    count = sum(len(ep["next.done"]) for ep in episodes)
+    capacity = cfg.offline_capacity if cfg.offline_capacity > 1 else count
+    if tr.cfg.imperfection != cfg.imperfection:
+        raise ValueError("prepare_demos: the trainer was built for another base policy (train.imperfection)")
+    # the trainer's base policy: its relabelling program compiles once for every run that shares the trainer
+    buf = D.relabel_and_fill(episodes, tr.base_policy, R.init(_transition_spec(cfg), capacity),
+                             jax.random.fold_in(key, 1))
+    info = {"source": source, "episodes": len(episodes), "transitions": count, "capacity": capacity,
+            "per_task": D.summarize(episodes, stats), "prepare_s": round(time.perf_counter() - t0, 1)}
+    if not quiet:
+        print(f"demonstrations: {len(episodes)} episodes, {count} transitions ({source}, "
+              f"{info['prepare_s']} s)", flush=True)
+    return res._replace(train=dataclasses.replace(cfg, offline_capacity=capacity)), buf, info
+
+
+def _broadcast(tree, n: int):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)
+
+
+def _transition_spec(cfg):
+    from findjax.rl import replay as R
+    from findjax.sim import layout as L
+
+    return R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim, cfg.learner.act_dim)
+
+
+def _empty_offline(cfg, n: int):
+    """``n`` members' empty offline buffers of ``cfg.offline_capacity`` rows (the shape a checkpoint restores)."""
+    from findjax.rl import replay as R
+
+    return _broadcast(R.init(_transition_spec(cfg), cfg.offline_capacity), n)
+
+
 def run(
     preset: str = "cpu",
     overrides: Mapping | Sequence[str] | None = None,
@@ -194,9 +258,25 @@ def run(
     """
     res = resolve_run(preset, overrides)
     rows, hp, lp = members_of(res, variants)
-    rc, cfg, S, W = res.run, res.train, len(rows), res.train.num_workspaces
     outdir = pathlib.Path(out)
-    ckpts = CheckpointManager(outdir / "checkpoints", keep=rc.keep_checkpoints)
+    cfg_path = outdir / "config.json"
+    ckpts = CheckpointManager(outdir / "checkpoints", keep=res.run.keep_checkpoints)
+    latest = ckpts.latest()
+    if not resume and (latest is not None or (outdir / "metrics.jsonl").exists()):
+        raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
+    if resume and not cfg_path.exists():
+        raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
+    tr = trainer or Trainer(res, len(rows))
+    offline, demo_info = None, None
+    if uses_demos(res.run):
+        if resume and latest is not None and cfg_path.exists():
+            # the buffer comes back from the checkpoint; only its size is needed
+            old_train = json.loads(cfg_path.read_text())["train"]
+            res = res._replace(train=dataclasses.replace(res.train, offline_capacity=old_train["offline_capacity"]))
+        else:  # a new run, or one killed before its first checkpoint: (again) the same, deterministic buffer
+            res, offline, demo_info = prepare_demos(res, tr, quiet)
+            offline = _broadcast(offline, len(rows))
+    rc, cfg, S, W = res.run, res.train, len(rows), res.train.num_workspaces
     conventions = {
         "online_step": "one transition of one workspace (the paper's unit on one robot)",
         "online_steps_per_vectorised_step": W,
@@ -212,28 +292,25 @@ def run(
               "hparams": [{k: float(v[i]) for k, v in hp._asdict().items()} for i in range(S)],
               "loop_params": [{k: float(v[i]) for k, v in lp._asdict().items()} for i in range(S)],
               "conventions": conventions}
-    cfg_path = outdir / "config.json"
-    latest = ckpts.latest()
     if resume:
-        if not cfg_path.exists():
-            raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
         old = json.loads(cfg_path.read_text())
         diff = sorted(k for k in config if k != "device"
                       and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
         if diff:
             raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
-    elif latest is not None or (outdir / "metrics.jsonl").exists():
-        raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
     outdir.mkdir(parents=True, exist_ok=True)
     if not resume:
         atomic_write_text(cfg_path, json.dumps(config, indent=1))
+    if demo_info is not None:
+        atomic_write_text(outdir / "demos.json", json.dumps(demo_info, indent=1))
 
-    tr = trainer or Trainer(res, S)
     keys = _member_keys(rc.seed, rows)
     chunk_keys, eval_keys = _fold(keys, CHUNK_STREAM), _fold(keys, EVAL_STREAM)
     t_start = time.perf_counter()
 
-    state = tr.init(_fold(keys, INIT_STREAM), hp, lp)
+    if offline is None and uses_demos(rc):  # resuming: an empty buffer of the run's size, filled by the restore
+        offline = _empty_offline(cfg, S)
+    state = tr.init(_fold(keys, INIT_STREAM), hp, lp, offline)
     start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
     if resume and latest is not None:
         restored = ckpts.restore(latest, like={"state": state})
@@ -392,9 +469,11 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     for row in config["members"]:
         variants.setdefault(row["variant"], row["overrides"])
     rows, hp, lp = members_of(res, variants)
+    res = res._replace(train=dataclasses.replace(res.train, offline_capacity=config["train"]["offline_capacity"]))
     tr = trainer or Trainer(res, len(rows))
     keys = _member_keys(res.run.seed, rows)
-    like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp)}
+    offline = _empty_offline(res.train, len(rows))
+    like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp, offline)}
     restored = CheckpointManager(p / "checkpoints", keep=None).restore(step, like=like)
     members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
                                trainer=tr)
