@@ -206,6 +206,10 @@ def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, tmp_pa
     # relabelled by the imperfect base at the expert's phase: apart by its few-cm offsets, not by whole waypoints
     gap = np.linalg.norm(base[:, :3] - act[:, :3], axis=-1)
     assert 0.002 < np.median(gap) < 0.04, np.median(gap)
+    # the gripper commands agree except where the base releases early (out of phase, on 16 CPU demonstrations,
+    # they agreed on 61 % of the steps; in phase on 98 %)
+    agree = np.mean((base[:, 7] > 0.5) == (act[:, 7] > 0.5))
+    assert agree > 0.8, agree
     traces = D._TRACES["record"]
     s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
     assert D._TRACES["record"] == traces, "resuming recorded the demonstrations again"
