@@ -124,3 +124,54 @@ def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
     for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
         high[sl.start + 2] = 0.165
     assert float(np.asarray(S.PLANS[1](cfg, high, S.expert_reset(1, high))[0])[3, 2]) == pytest.approx(0.225)
+
+
+def _yaw_quat(deg):
+    a = np.radians(deg) / 2
+    return np.asarray([np.cos(a), 0.0, 0.0, np.sin(a)], np.float32)
+
+
+def _hand_yaw(q):
+    R = np.asarray(S.rot.to_mat(q))
+    return np.degrees(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def test_stack_hand_turns_by_the_smallest_yaw_across_the_45_degree_line():
+    """The stack's place orientation turns the hand from its grasp yaw by at most 45 deg: a lower cube knocked from
+    -35 to -71 deg (across the -45 deg line of its 90-deg symmetry) asks for a 36-deg turn, not the 54-deg turn
+    the other way that its own grasp orientation (yaw modulo 90 deg) gave; a held cube fluttering across the
+    line does not flip the hand."""
+    grasp = np.radians(-34.0)
+    down_yaw = _hand_yaw(np.asarray(S.DOWN_QUAT, np.float32))
+    for held, lower in ((-34.0, -35.5), (-34.0, -71.0), (-44.0, 44.0), (46.0, 44.0)):
+        q = S.stack_place_quat(np.float32(grasp), _yaw_quat(held), _yaw_quat(lower))
+        turn = (_hand_yaw(q) - down_yaw - np.degrees(grasp) + 180) % 360 - 180
+        expect = (lower - held + 45) % 90 - 45
+        assert abs(turn - expect) < 1e-3 and abs(turn) <= 45, (held, lower, turn)
+    # the old rule on the knocked cube: the lower cube's own grasp orientation, 54 deg the other way
+    old = (_hand_yaw(S.cube_grasp_quat(_yaw_quat(-71.0))) - down_yaw + 180) % 360 - 180
+    assert old == pytest.approx(19.0, abs=1e-3)
+
+
+def test_stack_lets_go_over_the_cube_centre_frozen_at_the_last_held_step():
+    """``follow`` records the chosen cube's centre while the hand holds it (closed or loosened grip) and stops
+    recording once the hand opens; the stack's opening and retreat waypoints stand over that point however far
+    the cube is pushed afterwards (centred on the cube as it is now, the hand followed a finger's push)."""
+    cfg = S.ExpertConfig()
+    z = _z_for(2)
+    st = S.expert_reset(2, z)._replace(obj=np.int32(0))
+    wps, hold, tol, n = S.PLANS[2](cfg, z, st)
+    g = np.asarray(wps)[:, 7]
+    relax = int(np.argmax(g == S.RELAX))
+    held = z.copy()
+    held[L.CUBE_A_POS] = (0.41, 0.02, 0.08)
+    _, st_h = S.follow(cfg, st._replace(idx=np.int32(relax)), wps, hold, tol, n, held)
+    np.testing.assert_allclose(np.asarray(st_h.grip_xy), (0.41, 0.02), atol=1e-6)
+    pushed = held.copy()
+    pushed[L.CUBE_A_POS] = (0.44, 0.03, 0.08)  # a finger pushed it 3 cm while opening
+    st_o = st_h._replace(idx=np.int32(relax + 1))
+    _, st_o2 = S.follow(cfg, st_o, wps, hold, tol, n, pushed)
+    np.testing.assert_allclose(np.asarray(st_o2.grip_xy), (0.41, 0.02), atol=1e-6)
+    w_open = np.asarray(S.PLANS[2](cfg, pushed, st_o2)[0])
+    for k in (relax + 1, relax + 2):  # open, retreat
+        np.testing.assert_allclose(w_open[k, :2], (0.41, 0.02), atol=1e-6)

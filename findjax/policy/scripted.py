@@ -88,6 +88,14 @@ class ExpertState(NamedTuple):
     # the chosen cube's height at the episode's start: the lift after the grasp goes above it (a height taken from
     # the held cube as it rises would rise with it, and the arm chased it up to 0.6 m until the waypoint timed out)
     obj_z0: jax.Array
+    # [2] the chosen cube's centre (x, y) at the last step the hand held it (a closed or loosened grip), written by
+    # ``follow``: a stack lets go and retreats over this frozen point. Centred on the cube as it is *now*, a finger
+    # that pushed the cube while opening moved the target with it, and the hand walked 2.5-9 cm sideways and
+    # dragged the upper cube off (experiments/RESULTS.md)
+    grip_xy: jax.Array
+    # the hand's yaw for grasping the chosen cube, from the cube's yaw at the episode's start (modulo 90 deg): a
+    # stack turns the hand from it (``stack_place_quat``)
+    grasp_yaw: jax.Array
 
     def executed(self, proposed, executed) -> "ExpertState":
         """This state told what was executed instead of its proposal (any batch shape): ``shift = (executed -
@@ -102,12 +110,30 @@ def _cube(z, obj):
     return pos, quat, other
 
 
+def _yaw(quat):
+    R = rot.to_mat(quat)
+    return jnp.arctan2(R[1, 0], R[0, 0])
+
+
+def _wrap90(angle):
+    """An angle modulo 90 deg, in [-45, 45) deg (a cube's yaw symmetry)."""
+    return jnp.mod(angle + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+
+
 def cube_grasp_quat(cube_quat):
     """Top-down hand orientation whose fingers meet two faces of a cube (its yaw modulo 90 deg)."""
-    R = rot.to_mat(cube_quat)
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    yaw = jnp.mod(yaw + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
-    return rot.mul(rot.yaw(yaw), jnp.asarray(DOWN_QUAT, cube_quat.dtype))
+    return rot.mul(rot.yaw(_wrap90(_yaw(cube_quat))), jnp.asarray(DOWN_QUAT, cube_quat.dtype))
+
+
+def stack_place_quat(grasp_yaw, held_quat, lower_quat):
+    """Hand orientation that sets the held cube on the lower one face to face: the hand's yaw at the grasp
+    (``grasp_yaw``, fixed at the episode's start) turned by the smallest yaw (at most 45 deg) that aligns the two
+    cubes as they are now. The lower cube's own grasp orientation would do for an undisturbed cube, but a yaw
+    modulo 90 deg jumps by 90 deg where it crosses +-45 deg: a lower cube knocked across that line as the held one
+    came down turned the hand (and the held cube) by up to 90 deg on top of it, and a held cube near the line made
+    the hand flip back and forth while it let go."""
+    turn = _wrap90(_yaw(lower_quat) - _yaw(held_quat))
+    return rot.mul(rot.yaw(grasp_yaw + turn), jnp.asarray(DOWN_QUAT, held_quat.dtype))
 
 
 def _wp(pos, quat, g):
@@ -132,18 +158,19 @@ def held_offset(z, held_pos):
     return d * jnp.minimum(1.0, SERVO_TRUST / jnp.maximum(jnp.linalg.norm(d), 1e-9))
 
 
-def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None):
+def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None, release_xy=None):
     """Approach above, descend, close, lift, carry, lower, open, retreat. ``place_pos`` is where the object's
     centre goes; the lift after the grasp goes to ``carry_z`` or 6 cm above ``lift_from`` (the cube's height at
     the episode's start), whichever is higher. With ``offset`` (``held_offset``, measured from the object at
     ``grasp_pos``) the waypoints that carry the object add it, and the opening and the retreat centre the hand
-    over the object's centre instead: the offset measured while the fingers open and slide feeds back into the
-    target and walks the hand sideways, and a finger then drags the released object off its support."""
+    over ``release_xy``, the object's centre frozen at the last held step (``ExpertState.grip_xy``): a target
+    that follows the offset or the object while the fingers open and slide walks the hand sideways, and a finger
+    then drags the released object off its support."""
     place_quat = grasp_quat if place_quat is None else place_quat
     up = lambda p, h: p.at[2].set(h)  # noqa: E731
     above = up(grasp_pos, grasp_pos[2] + 0.1)
     site = place_pos if offset is None else place_pos + offset
-    let_go = site if offset is None else jnp.concatenate([grasp_pos[:2], site[2:]])
+    let_go = site if offset is None else jnp.concatenate([release_xy, site[2:]])
     wps = [
         _wp(above, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, OPEN),
@@ -194,7 +221,8 @@ def _plan_stack(cfg, z, st):
     # 0-5 mm below the site in the grasp), over the lower cube's centre with the measured horizontal grasp offset:
     # pressed onto the lower cube, the contact stores energy that throws both on release
     place = other + jnp.asarray([0.0, 0.0, STACK_DZ], z.dtype)
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, cube_grasp_quat(other_q), held_offset(z, pos)))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, stack_place_quat(st.grasp_yaw.astype(z.dtype), quat, other_q), held_offset(z, pos),
+                                 st.grip_xy.astype(z.dtype)))
 
 
 def _plan_unstack(cfg, z, st):
@@ -404,6 +432,8 @@ def expert_reset(task, z) -> ExpertState:
         t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
         rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
         obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
+        grip_xy=jnp.where(obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(jnp.float32),
+        grasp_yaw=_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))).astype(jnp.float32),
     )
 
 
@@ -429,7 +459,10 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
     reached = (err < tol[i]) & ((rest_t >= cfg.final_steps) | (st.idx < n - 1))
     advance = (t_wp >= hold[i]) & (reached | (t_wp >= cfg.max_wp_steps))
     idx = jnp.where(advance, jnp.minimum(st.idx + 1, n), st.idx)
-    nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n), rest_t=rest_t)
+    cube_xy = jnp.where(st.obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(st.grip_xy.dtype)
+    grip_xy = jnp.where(action[7] >= 0.5, cube_xy, st.grip_xy)
+    nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n), rest_t=rest_t,
+                      grip_xy=grip_xy)
     return action, nxt
 
 
