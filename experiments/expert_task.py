@@ -1,6 +1,7 @@
 """One task's scripted expert on fresh layouts, in small batches: the CPU harness for diagnosing expert failures.
 
     python experiments/expert_task.py --task stack --batch 16 --repeats 6 --out stack.npz
+    python experiments/expert_task.py --explain stack.npz    # one line per failed episode
 
 Runs only the chosen task's plan (no ``lax.switch`` over the eight), so a batch of 16 compiles in about a minute
 and then runs in about 10 s on 2 CPU cores; ``--repeats`` batches with fresh layouts reuse the compiled program.
@@ -23,6 +24,7 @@ from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
 from findjax.agent.loop import TIME_LIMIT
 from findjax.policy import scripted as S
+from findjax.sim import layout as L
 from findjax.sim.layouts import sample_layout
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
@@ -58,14 +60,40 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
     return jax.jit(run)
 
 
+def explain(path: str) -> None:
+    """One line per feasible episode the oracle failed: its length, the waypoint it ended on, whether the physics
+    froze (the workspace's ``unstable`` guard holds the state: a step where nothing moved before the end), the
+    farthest any cube ended from the table's centre area, and the hand's largest sideways travel from where it
+    stood when the first open command after the grasp (waypoint 9 of a pick and place) began."""
+    d = np.load(path)
+    z, idx = d["z"], d["idx"]
+    bad = np.flatnonzero(d["feasible"] & ~d["success"])
+    print(f"{path}: {len(bad)} failed of {int(d['feasible'].sum())} feasible")
+    for e in bad:
+        n = int(d["steps"][e])
+        still = np.all(np.abs(np.diff(z[:n, e, :L.GRIPPER_OPENING + 1], axis=0)) < 1e-9, axis=1)
+        ee = z[:, e, L.EE_POS]
+        rel = np.flatnonzero(idx[:n, e] >= 9)
+        side = np.linalg.norm(ee[rel[0]:n, :2] - ee[rel[0], :2], axis=-1).max() if len(rel) else float("nan")
+        cubes = np.stack([d["z1"][e, L.CUBE_A_POS], d["z1"][e, L.CUBE_B_POS]])
+        far = np.abs(cubes[:, :2] - np.asarray([0.45, 0.0])).max()
+        print(f"  episode {e}: {n} steps, ended on waypoint {int(idx[n - 1, e])}, physics froze: {bool(still.any())}, "
+              f"a cube ended {far:.2f} m from (0.45, 0), hand's sideways travel from the release {side:.3f} m")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
-    p.add_argument("--task", required=True, help="task name or id")
+    p.add_argument("--explain", default=None, metavar="NPZ", help="describe the failures in a saved --out file")
+    p.add_argument("--task", help="task name or id")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help=".npz with every episode's trajectory")
     a = p.parse_args(argv)
+    if a.explain:
+        return explain(a.explain)
+    if a.task is None:
+        p.error("--task is required (or --explain NPZ)")
     task = NAMES.index(a.task) if a.task in NAMES else int(a.task)
     if not 0 <= task < len(NAMES):
         raise SystemExit(f"--task: one of {NAMES} or 0..7, got {a.task!r}")
