@@ -94,7 +94,7 @@ def main(argv=None):
         return explain(a.explain)
     if a.task is None:
         p.error("--task is required (or --explain NPZ)")
-    task = NAMES.index(a.task) if a.task in NAMES else int(a.task)
+    task = NAMES.index(a.task) if a.task in NAMES else int(a.task) if a.task.isdigit() else -1
     if not 0 <= task < len(NAMES):
         raise SystemExit(f"--task: one of {NAMES} or 0..7, got {a.task!r}")
     run = make_run(Workspace(), task, a.batch)

@@ -15,7 +15,8 @@ def _z_for(task):
     """A scene-state vector with the poses of a fresh layout where ``task`` is feasible (flags unused by plans)."""
     lay = np.asarray(sample_task_layouts(jax.random.PRNGKey(0), 1))[task]
     z = np.zeros(L.Z_SIZE, np.float32)
-    z[:22] = lay[:22]
+    z[:L.DRAWER_OPENING] = lay[1:22]  # the layout is qpos[9:]: the drawer's slide first, then the three bodies
+    z[L.DRAWER_OPENING] = lay[0]
     z[L.EE_POS] = (0.45, 0.0, 0.3)
     return z
 
@@ -175,3 +176,24 @@ def test_stack_lets_go_over_the_cube_centre_frozen_at_the_last_held_step():
     w_open = np.asarray(S.PLANS[2](cfg, pushed, st_o2)[0])
     for k in (relax + 1, relax + 2):  # open, retreat
         np.testing.assert_allclose(w_open[k, :2], (0.41, 0.02), atol=1e-6)
+
+
+def test_mug_put_down_spot_avoids_both_cubes_and_the_branch_tip():
+    """Unhang's put-down spot keeps clear of both cubes and of the tip of the branch the mug comes down past; a
+    cube task's spot keeps clear of the other cube and the mug. (A mug task used to keep clear of the mug's own
+    place and one cube, and set the mug down on the other cube.)"""
+    z = _z_for(7)
+    spots = np.asarray(S.PLACE_SPOTS, np.float32)
+    # the mug on the tree, cube a on the spot farthest from the mug and cube b (the old rule's choice), cube b on
+    # the spot under the tip: the mug goes to neither
+    z[L.MUG_POS] = (0.593, -0.024, 0.177)
+    z[L.CUBE_A_POS] = (*spots[2], 0.025)
+    z[L.CUBE_B_POS] = (*spots[3], 0.025)
+    got = np.asarray(S.choose_place(7, z, np.int32(0)))
+    tip = np.asarray(S.BRANCH_B[:2])
+    for c in (spots[2], spots[3]):
+        assert np.linalg.norm(got - c) > 0.05
+    assert np.linalg.norm(got - tip) > 0.05
+    # the cube task with the same scene moves cube a: it avoids cube b and the mug, not cube a's own place
+    got_cube = np.asarray(S.choose_place(1, z, np.int32(0)))
+    assert np.linalg.norm(got_cube - spots[3]) > 0.05 and np.linalg.norm(got_cube - z[L.MUG_POS][:2]) > 0.05

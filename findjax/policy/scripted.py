@@ -416,19 +416,28 @@ def choose_object(task, z):
     return jnp.where(row[0] | ~row[1], 0, 1).astype(jnp.int32)
 
 
-def choose_place(z, obj):
-    """The free table spot (farthest from the other cube and the mug) for a put-down."""
-    other = jnp.where(obj == 0, z[L.CUBE_B_POS], z[L.CUBE_A_POS])[:2]
-    mug = z[L.MUG_POS][:2]
+def choose_place(task, z, obj):
+    """The free table spot for a put-down, farthest from what is in the way: for a cube task, the other cube and
+    the mug; for a mug task (unhang), both cubes and the branch's tip (``BRANCH_B``), since the mug comes down
+    from 0.25 m, the tip's height, and a mug 8 cm wide lowered within 4 cm of the tip's footprint hits it.
+
+    Until the seventh session a mug task kept clear of the mug (its own place on the tree) and one cube only. On
+    CPU (96 layouts) 6 of 11 failed unhangs set the mug down on the cube it ignored and the physics froze; with
+    both cubes avoided, all 9 failures came at the spot (0.5, -0.04) under the tip (experiments/RESULTS.md)."""
+    a, b, mug = z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2], z[L.MUG_POS][:2]
+    tip = jnp.asarray(BRANCH_B[:2], z.dtype)
+    mug_task = task >= 6
+    obstacles = jnp.stack([jnp.where(mug_task, a, jnp.where(obj == 0, b, a)), jnp.where(mug_task, b, mug),
+                           jnp.where(mug_task, tip, mug)])
     spots = jnp.asarray(PLACE_SPOTS, z.dtype)
-    clear = jnp.minimum(jnp.linalg.norm(spots - other, axis=-1), jnp.linalg.norm(spots - mug, axis=-1))
+    clear = jnp.min(jnp.linalg.norm(spots[:, None] - obstacles[None], axis=-1), axis=1)
     return spots[jnp.argmax(clear)]
 
 
 def expert_reset(task, z) -> ExpertState:
     obj = choose_object(task, z)
     return ExpertState(
-        task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(z, obj), idx=jnp.int32(0),
+        task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(task, z, obj), idx=jnp.int32(0),
         t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
         rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
         obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
