@@ -17,7 +17,8 @@ correct:
 Measured (H100, experiments/RESULTS.md, `benchmarks/gpu.sh calibrate`): these defaults give a **56.0 %** mean over
 1024 fresh layouts per task (10.6 % unhang to 90.2 % unstack), the paper's fine-tuned pi0.5 being ~55 %; the
 imperfection scaled by 0.75 / 1.5 gives 65.4 % / 41.3 %. That was with the expert at commit 733eaa2; the expert's
-in-loop changes after it (unhang's grasp and approach, the wait for a scene at rest) are not re-measured here.
+changes after it (unhang's grasp and approach, the wait for a scene at rest, the fixed lift height, the stack's
+release and the mug's put-down spot of the seventh session) are not in those numbers.
 """
 from __future__ import annotations
 
