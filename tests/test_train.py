@@ -245,3 +245,36 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
         os.environ.pop("FINDJAX_RUN", None)
     for name in ("learning_curves.png", "task_sampling.png", "per_task.png"):
         assert (out / "figures" / name).stat().st_size > 1000
+
+
+def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, capsys):
+    """experiments/sweep_table.py (the RESULTS.md sweep tables) on the tiny run: a column per requested
+    evaluation, the last evaluations' mean, the last chunk's mean Q and executed correction; the same from a .tgz."""
+    import importlib.util
+    import tarfile
+
+    out, _ = reference
+    spec = importlib.util.spec_from_file_location(
+        "sweep_table", pathlib.Path(__file__).parent.parent / "experiments" / "sweep_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main([str(out), "--at", "0,800", "--last", "2"]) == 0
+    text = capsys.readouterr().out
+    head, rule, row = text.strip().splitlines()
+    assert [c.strip() for c in head.strip("|").split("|")] == [
+        "variant", "seeds", "0", "800", "1200", "mean of the last 2 points", "mean Q", "executed correction"]
+    evals = [e["mean_success"] for e in _records(out / "evals.jsonl")]
+    last_metrics = _records(out / "metrics.jsonl")[-1]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == json.loads((out / "config.json").read_text())["members"][0]["variant"] and cells[1] == "1"
+    assert [float(c) for c in cells[2:5]] == pytest.approx(evals, abs=5e-4)
+    assert float(cells[-3]) == pytest.approx(np.mean(evals[-2:]), abs=5e-4)
+    assert float(cells[-2]) == pytest.approx(last_metrics["learner/q_mean"], abs=5e-4)
+    assert float(cells[-1]) == pytest.approx(last_metrics["residual_norm"], abs=5e-4)
+    arch = tmp_path / "run.tgz"
+    with tarfile.open(arch, "w:gz") as tf:
+        tf.add(out, arcname="run")
+    assert mod.main([str(arch), "--at", "0,800", "--last", "2"]) == 0
+    assert capsys.readouterr().out == text
+    with pytest.raises(SystemExit, match="--last"):
+        mod.main([str(out), "--last", "0"])
