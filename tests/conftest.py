@@ -9,11 +9,14 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite's time is mostly XLA:CPU compiling MJX programs, and these tests run each program for a few hundred
-# steps: LLVM's optimisation passes cost more than they save. Level 0 changes how fast the code runs, not what it
-# computes. Measured on 2 cores with a cold cache: the whole suite 1245 s -> 1042 s (the programs ran 3x
-# slower; an MJX scene's compile went 38 s -> 26 s). Set FINDJAX_TEST_XLA_OPT=1 to test at XLA's default level.
-if os.environ.get("FINDJAX_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# steps: LLVM's optimisation passes cost more than they save. Level 0 keeps the program's semantics; float results
+# can differ in the last bits, and contact dynamics amplify that as they do any change to a compiled program (the
+# stack expert's 3 test layouts, an xfail, passed at level 0 and failed at the default level). Measured on 2 cores,
+# cold cache: the whole suite 1245 s -> 1042 s; the programs ran ~3x slower, an MJX scene's compile went 38 s ->
+# 26 s. Set FINDJAX_TEST_XLA_OPT=1 to test at XLA's default level.
+_flags = os.environ.get("XLA_FLAGS", "")
+if os.environ.get("FINDJAX_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
 
 import findjax  # noqa: E402,F401  (applies the CPU XLA flag before jax starts)
 import jax  # noqa: E402

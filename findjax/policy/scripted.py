@@ -158,7 +158,8 @@ def held_offset(z, held_pos):
     return d * jnp.minimum(1.0, SERVO_TRUST / jnp.maximum(jnp.linalg.norm(d), 1e-9))
 
 
-def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None, release_xy=None):
+def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None,
+                    release_xy=None):
     """Approach above, descend, close, lift, carry, lower, open, retreat. ``place_pos`` is where the object's
     centre goes; the lift after the grasp goes to ``carry_z`` or 6 cm above ``lift_from`` (the cube's height at
     the episode's start), whichever is higher. With ``offset`` (``held_offset``, measured from the object at
@@ -221,7 +222,8 @@ def _plan_stack(cfg, z, st):
     # 0-5 mm below the site in the grasp), over the lower cube's centre with the measured horizontal grasp offset:
     # pressed onto the lower cube, the contact stores energy that throws both on release
     place = other + jnp.asarray([0.0, 0.0, STACK_DZ], z.dtype)
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, stack_place_quat(st.grasp_yaw.astype(z.dtype), quat, other_q), held_offset(z, pos),
+    place_quat = stack_place_quat(st.grasp_yaw.astype(z.dtype), quat, other_q)
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, place_quat, held_offset(z, pos),
                                  st.grip_xy.astype(z.dtype)))
 
 
@@ -458,7 +460,10 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
     "Reached" compares the arm with the waypoint as executed: shifted by the correction the last executed action
     made to this policy's proposal (``st.shift``, set by ``ExpertState.executed``). Without it, a residual that
     cancels a base policy's offset keeps the arm away from the biased waypoint, every waypoint waits out
-    ``max_wp_steps``, and the episode times out exactly when the correction is right."""
+    ``max_wp_steps``, and the episode times out exactly when the correction is right.
+
+    While the commanded grip is closed or loosened (the hand holds the chosen cube) the cube's centre is recorded
+    in ``st.grip_xy``; it stays frozen once the hand opens (a stack lets go over it)."""
     i = jnp.minimum(st.idx, K - 1)
     action = wps[i]
     err = jnp.linalg.norm(z[L.EE_POS] - (action[:3] + st.shift))
