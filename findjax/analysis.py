@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import warnings
 from typing import Any
 
 import numpy as np
@@ -73,13 +74,16 @@ def learning_curves(run: dict) -> dict[str, dict[str, np.ndarray]]:
                        else np.full(len(run["metrics"][i]["chunk"]), np.nan) for i in idx])
         n = len(idx)
         t95 = _t95(n - 1) if n > 1 else math.nan
+        with warnings.catch_warnings():  # a chunk before any judged episode has no rolling value: it stays NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ro_mean, ro_std = np.nanmean(ro, 0), np.nanstd(ro, 0)
         out[v] = {
             "online_steps": run["evals"][idx[0]]["online_steps"], "eval_mean": ev.mean(0),
             "eval_std": ev.std(0, ddof=1) if n > 1 else np.zeros(ev.shape[1]),
             "eval_ci95": t95 * ev.std(0, ddof=1) / math.sqrt(n) if n > 1 else np.full(ev.shape[1], np.nan),
             "metric_steps": run["metrics"][idx[0]]["online_steps"],
-            "rolling_mean": np.nanmean(ro, 0) if np.isfinite(ro).any() else ro[0],
-            "rolling_std": np.nanstd(ro, 0) if np.isfinite(ro).any() else ro[0],
+            "rolling_mean": ro_mean if np.isfinite(ro).any() else ro[0],
+            "rolling_std": ro_std if np.isfinite(ro).any() else ro[0],
             "seeds": n, "final_eval_per_seed": ev[:, -1],
         }
     return out
