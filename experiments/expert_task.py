@@ -2,6 +2,8 @@
 
     python experiments/expert_task.py --task stack --batch 16 --repeats 6 --out stack.npz
     python experiments/expert_task.py --explain stack.npz    # one line per failed episode
+    python experiments/expert_task.py --explain unhang.npz --task unhang_mug  # (--task for files saved before the
+                                                                             #  task was kept in them)
 
 Runs only the chosen task's plan (no ``lax.switch`` over the eight), so a batch of 16 compiles in about a minute
 and then runs in about 10 s on 2 CPU cores; ``--repeats`` batches with fresh layouts reuse the compiled program.
@@ -60,25 +62,62 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
     return jax.jit(run)
 
 
-def explain(path: str) -> None:
+UNHANG_OPEN_WP = 11  # unhang's open waypoint: the mug has been set down
+
+
+def explain(path: str, task: int | None = None) -> None:
     """One line per feasible episode the oracle failed: its length, the waypoint it ended on, whether the physics
-    froze (the workspace's ``unstable`` guard holds the state: a step where nothing moved before the end), the
-    farthest any cube ended from the table's centre area, and the hand's largest sideways travel from where it
-    stood when the first open command after the grasp (waypoint 9 of a pick and place) began."""
+    froze (the workspace's ``unstable`` guard holds the state: a step where nothing in z moved, arm included,
+    before the end), how far any cube ended from the table's centre (the larger of |x - 0.45| and |y|), and the
+    hand's largest sideways travel from where it stood when the first open command after the grasp (waypoint 9
+    of a pick and place) began. For unhang (the file's task, or ``task`` for files without one) also where the mug
+    was set down (its nearest put-down spot), how far it ended from the nearer cube and its final tilt, and at
+    the end a tally of successes per put-down spot over the feasible episodes that set the mug down."""
     d = np.load(path)
     z, idx = d["z"], d["idx"]
+    task = int(d["task"]) if "task" in d else task
+    unhang = task == NAMES.index("unhang_mug")
+    spots = np.asarray(S.PLACE_SPOTS)
     bad = np.flatnonzero(d["feasible"] & ~d["success"])
     print(f"{path}: {len(bad)} failed of {int(d['feasible'].sum())} feasible")
     for e in bad:
         n = int(d["steps"][e])
-        still = np.all(np.abs(np.diff(z[:n, e, :L.GRIPPER_OPENING + 1], axis=0)) < 1e-9, axis=1)
+        still = np.all(np.abs(np.diff(z[:n, e, :L.EE_POS.stop], axis=0)) < 1e-9, axis=1)
         ee = z[:, e, L.EE_POS]
         rel = np.flatnonzero(idx[:n, e] >= 9)
         side = np.linalg.norm(ee[rel[0]:n, :2] - ee[rel[0], :2], axis=-1).max() if len(rel) else float("nan")
         cubes = np.stack([d["z1"][e, L.CUBE_A_POS], d["z1"][e, L.CUBE_B_POS]])
         far = np.abs(cubes[:, :2] - np.asarray([0.45, 0.0])).max()
-        print(f"  episode {e}: {n} steps, ended on waypoint {int(idx[n - 1, e])}, physics froze: {bool(still.any())}, "
-              f"a cube ended {far:.2f} m from (0.45, 0), hand's sideways travel from the release {side:.3f} m")
+        line = (f"  episode {e}: {n} steps, ended on waypoint {int(idx[n - 1, e])}, physics froze: "
+                f"{bool(still.any())}, a cube ended {far:.2f} m from (0.45, 0), hand's sideways travel from the "
+                f"release {side:.3f} m")
+        if unhang:
+            down = _set_down_xy(z, idx, e)
+            mug = d["z1"][e, L.MUG_POS]
+            near = np.linalg.norm(cubes[:, :2] - mug[:2], axis=-1).min()
+            tilt = np.degrees(float(S.rot.tilt(d["z1"][e, L.MUG_QUAT])))
+            line += (f"; mug set down at spot {_spot(spots, down)}, ended {near:.3f} m from the nearer cube, "
+                     f"tilt {tilt:.0f} deg")
+        print(line)
+    if unhang:  # successes per put-down spot
+        tally = {}
+        for e in np.flatnonzero(d["feasible"]):
+            down = _set_down_xy(z, idx, e)
+            if down is not None:
+                k = _spot(spots, down)
+                ok, tot = tally.get(k, (0, 0))
+                tally[k] = (ok + int(d["success"][e]), tot + 1)
+        print("  successes per put-down spot: " + ", ".join(f"{k} {ok}/{tot}" for k, (ok, tot) in sorted(tally.items())))
+
+
+def _set_down_xy(z, idx, e):
+    """The mug's (x, y) at the first step of unhang's open waypoint, or None if the episode never got there."""
+    t = np.flatnonzero(idx[:, e] >= UNHANG_OPEN_WP)
+    return z[t[0], e, L.MUG_POS][:2] if len(t) else None
+
+
+def _spot(spots, xy):
+    return "none" if xy is None else str(tuple(float(v) for v in spots[np.argmin(np.linalg.norm(spots - xy, axis=-1))]))
 
 
 def main(argv=None):
@@ -91,7 +130,10 @@ def main(argv=None):
     p.add_argument("--out", default=None, help=".npz with every episode's trajectory")
     a = p.parse_args(argv)
     if a.explain:
-        return explain(a.explain)
+        t = None
+        if a.task is not None:
+            t = NAMES.index(a.task) if a.task in NAMES else int(a.task) if a.task.isdigit() else None
+        return explain(a.explain, t)
     if a.task is None:
         p.error("--task is required (or --explain NPZ)")
     task = NAMES.index(a.task) if a.task in NAMES else int(a.task) if a.task.isdigit() else -1
@@ -110,7 +152,7 @@ def main(argv=None):
     f = cat["feasible"]
     print(f"{NAMES[task]}: {cat['success'][f].mean():.3f} over {f.sum()} feasible episodes")
     if a.out:
-        np.savez_compressed(a.out, **cat)
+        np.savez_compressed(a.out, task=np.int32(task), **cat)
 
 
 if __name__ == "__main__":

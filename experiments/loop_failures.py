@@ -1,6 +1,7 @@
 """Where a policy fails inside the persistent loop: every ended episode's task, verdict and scenes, kept for study.
 
     python experiments/loop_failures.py --workspaces 16 --steps 3000 --out loop_failures.npz
+    python experiments/loop_failures.py --explain loop_failures.npz   # the tables again, and the failed unhangs
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
@@ -22,6 +23,7 @@ import numpy as np
 from findjax.agent.loop import LoopParams, make_loop
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.sim import layout as L
+from findjax.sim import rotations as rot
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 
@@ -78,8 +80,34 @@ def summarize(r: dict) -> None:
         print(f"  {NAMES[t]}: {r['success'][m].mean():.1%} ({m.sum()}) | " + ", ".join(parts))
 
 
+def _tilt_deg(q):
+    return np.degrees(np.asarray(rot.tilt(np.asarray(q, np.float32))))
+
+
+def explain_unhang(r: dict, near_deg: float = 15.0) -> None:
+    """The failed unhangs: the task before, the mug's tilt at the start beside the settled hang pose's, and where
+    the mug ended (still on the tree or not); then how many started at least ``near_deg`` from the settled tilt."""
+    from findjax.sim.layouts import HANG_QUAT
+
+    settled = float(_tilt_deg(HANG_QUAT))
+    fail = np.flatnonzero((r["task"] == NAMES.index("unhang_mug")) & ~r["success"])
+    tilt0 = _tilt_deg(r["z_pre"][fail][:, L.MUG_QUAT])
+    on_tree = r["z_end"][fail][:, L.FLAG["mug_on_tree"]] > 0.5
+    print(f"failed unhangs: {len(fail)}; the settled hang pose's tilt {settled:.0f} deg")
+    for i, t0, tree in zip(fail, tilt0, on_tree):
+        p = r["prev_task"][i]
+        print(f"  episode {i}: after {'a fresh layout' if p < 0 else NAMES[p]}, mug tilt at the start {t0:.0f} deg, "
+              f"ended {'on the tree' if tree else 'off the tree'}")
+    far = np.abs(tilt0 - settled) >= near_deg
+    print(f"  on the tree at the end: {int(on_tree.sum())} of {len(fail)}; started >= {near_deg:.0f} deg from the "
+          f"settled tilt: {int(far.sum())} (tilt {tilt0[far].min() if far.any() else float('nan'):.0f}-"
+          f"{tilt0[far].max() if far.any() else float('nan'):.0f} deg), within: {int((~far).sum())}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--explain", default=None, metavar="NPZ", help="print the tables of a saved --out file, and its "
+                   "failed unhangs")
     p.add_argument("--policy", default="expert", choices=("expert", "base"))
     p.add_argument("--workspaces", type=int, default=16)
     p.add_argument("--steps", type=int, default=3000, help="control steps (every workspace)")
@@ -87,6 +115,11 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
     a = p.parse_args(argv)
+    if a.explain:
+        d = np.load(a.explain)
+        r = {k: d[k] for k in d}
+        summarize(r)
+        return explain_unhang(r)
     r = collect(a.policy, a.workspaces, a.steps, a.chunk, a.seed)
     summarize(r)
     np.savez_compressed(a.out, **r)

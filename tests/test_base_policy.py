@@ -139,9 +139,9 @@ def _hand_yaw(q):
 
 def test_stack_hand_turns_by_the_smallest_yaw_across_the_45_degree_line():
     """The stack's place orientation turns the hand from its grasp yaw by at most 45 deg: a lower cube knocked from
-    -35 to -71 deg (across the -45 deg line of its 90-deg symmetry) asks for a 36-deg turn, not the 54-deg turn
-    the other way that its own grasp orientation (yaw modulo 90 deg) gave; a held cube fluttering across the
-    line does not flip the hand."""
+    -35 to -71 deg (across the -45 deg line of its 90-deg symmetry) under a cube held at -34 deg asks for a 37-deg
+    turn, not the 53-deg turn the other way that its own grasp orientation (yaw modulo 90 deg) gave; a held cube
+    fluttering across the line does not flip the hand."""
     grasp = np.radians(-34.0)
     down_yaw = _hand_yaw(np.asarray(S.DOWN_QUAT, np.float32))
     for held, lower in ((-34.0, -35.5), (-34.0, -71.0), (-44.0, 44.0), (46.0, 44.0)):
@@ -149,7 +149,7 @@ def test_stack_hand_turns_by_the_smallest_yaw_across_the_45_degree_line():
         turn = (_hand_yaw(q) - down_yaw - np.degrees(grasp) + 180) % 360 - 180
         expect = (lower - held + 45) % 90 - 45
         assert abs(turn - expect) < 1e-3 and abs(turn) <= 45, (held, lower, turn)
-    # the old rule on the knocked cube: the lower cube's own grasp orientation, 54 deg the other way
+    # the old rule on the knocked cube: the lower cube's own grasp orientation, +19 deg (53 deg the other way)
     old = (_hand_yaw(S.cube_grasp_quat(_yaw_quat(-71.0))) - down_yaw + 180) % 360 - 180
     assert old == pytest.approx(19.0, abs=1e-3)
 

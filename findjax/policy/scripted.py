@@ -424,8 +424,8 @@ def choose_place(task, z, obj):
     from 0.25 m, the tip's height, and a mug 8 cm wide lowered within 4 cm of the tip's footprint hits it.
 
     Until the seventh session a mug task kept clear of the mug (its own place on the tree) and one cube only. On
-    CPU (96 layouts) 6 of 11 failed unhangs set the mug down on the cube it ignored and the physics froze; with
-    both cubes avoided, all 9 failures came at the spot (0.5, -0.04) under the tip (experiments/RESULTS.md)."""
+    CPU (96 layouts) 6 of 11 failed unhangs froze the physics with the mug set down on or against a cube; with both
+    cubes avoided, 8 of 9 failures came at the spot (0.5, -0.04) by the tip (experiments/RESULTS.md)."""
     a, b, mug = z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2], z[L.MUG_POS][:2]
     tip = jnp.asarray(BRANCH_B[:2], z.dtype)
     mug_task = task >= 6

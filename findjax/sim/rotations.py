@@ -64,6 +64,12 @@ def angle_between(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     return 2.0 * jnp.arccos(jnp.clip(d, 0.0, 1.0))
 
 
+def tilt(q: jnp.ndarray) -> jnp.ndarray:
+    """Angle (radians) between the body's z axis and the world's vertical, for [..., 4] quaternions."""
+    q = normalize(q)
+    return jnp.arccos(jnp.clip(1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2), -1.0, 1.0))
+
+
 def yaw(angle: jnp.ndarray) -> jnp.ndarray:
     """Quaternion of a rotation by ``angle`` about world z."""
     half = 0.5 * jnp.asarray(angle)

@@ -1,0 +1,83 @@
+"""The analysis commands of experiments/ that RESULTS.md quotes, on small synthetic records (no simulation)."""
+import importlib.util
+import pathlib
+
+import numpy as np
+
+from findjax.sim import layout as L
+from findjax.sim.layouts import HANG_QUAT
+from findjax.tasks import NAMES
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _unhang_file(tmp_path):
+    """Three feasible unhangs, T = 6 steps: episode 0 set the mug down at (0.5, -0.04) and failed with the physics
+    frozen from step 3; episode 1 succeeded at (0.38, 0.1); episode 2 failed before it set the mug down."""
+    T, E = 6, 3
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(T, E, L.Z_SIZE)).astype(np.float32)  # everything moves every step ...
+    z[3:, 0] = z[3, 0]  # ... except episode 0 from step 3 on
+    idx = np.zeros((T, E), np.int32)
+    idx[2:, 0] = 11
+    idx[1:, 1] = 11
+    z[2, 0, L.MUG_POS] = (0.51, -0.05, 0.05)
+    z[1, 1, L.MUG_POS] = (0.37, 0.1, 0.05)
+    z1 = np.zeros((E, L.Z_SIZE), np.float32)
+    z1[:, L.MUG_QUAT] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0)  # on its side: tilt 90 deg
+    z1[:, L.CUBE_A_POS] = (0.45, 0.0, 0.025)
+    z1[:, L.CUBE_B_POS] = (0.45, 1.2, 0.025)  # flung 1.2 m
+    z1[:, L.MUG_POS] = (0.45, 0.05, 0.045)
+    path = tmp_path / "unhang.npz"
+    np.savez(path, z=z, idx=idx, z1=z1, z0=z1, steps=np.full(E, T), feasible=np.ones(E, bool),
+             success=np.asarray([False, True, False]), task=np.int32(NAMES.index("unhang_mug")))
+    return path
+
+
+def test_expert_task_explain_lines_and_spot_tally(tmp_path, capsys):
+    et = _load("expert_task")
+    capsys.readouterr()  # what importing MJX printed
+    et.explain(str(_unhang_file(tmp_path)))
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("2 failed of 3 feasible")
+    e0, e2 = out[1], out[2]
+    assert e0.startswith("  episode 0: 6 steps, ended on waypoint 11, physics froze: True")
+    assert "a cube ended 1.20 m" in e0 and "spot (0.5, -0.04)" in e0 and "0.050 m from the nearer cube" in e0
+    assert "tilt 90 deg" in e0
+    assert "physics froze: False" in e2 and "spot none" in e2
+    assert out[3] == "  successes per put-down spot: (0.38, 0.1) 1/1, (0.5, -0.04) 0/1"
+
+
+def test_loop_failures_explain_counts_twisted_mugs(capsys):
+    lf = _load("loop_failures")
+    capsys.readouterr()
+
+    def quat_tilted(deg):  # the settled hang pose turned further about world x
+        a = np.radians(deg) / 2
+        extra = np.asarray([np.cos(a), np.sin(a), 0, 0])
+        w1, x1, y1, z1 = extra
+        w2, x2, y2, z2 = np.asarray(HANG_QUAT) / np.linalg.norm(HANG_QUAT)
+        return np.asarray([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                           w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+    n = 4
+    z_pre = np.zeros((n, L.Z_SIZE), np.float32)
+    z_end = np.zeros((n, L.Z_SIZE), np.float32)
+    for i, d in enumerate((0.0, 40.0, 5.0, 40.0)):
+        z_pre[i, L.MUG_QUAT] = quat_tilted(d)
+    z_end[:3, L.FLAG["mug_on_tree"]] = 1.0
+    r = {"task": np.asarray([7, 7, 7, 0]), "success": np.asarray([False, False, False, False]),
+         "prev_task": np.asarray([-1, 7, 2, 7]), "z_pre": z_pre, "z_end": z_end}
+    lf.explain_unhang(r)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("failed unhangs: 3;")
+    assert "after unhang_mug" in out[2] and "ended on the tree" in out[2]
+    assert out[-1].startswith("  on the tree at the end: 3 of 3; started >= 15 deg from the settled tilt: 1")
+    assert "within: 2" in out[-1]
