@@ -5,6 +5,7 @@ import pathlib
 import numpy as np
 
 from findjax.sim import layout as L
+from findjax.sim import rotations as rot
 from findjax.sim.layouts import HANG_QUAT
 from findjax.tasks import NAMES
 
@@ -60,12 +61,8 @@ def test_loop_failures_explain_counts_twisted_mugs(capsys):
     capsys.readouterr()
 
     def quat_tilted(deg):  # the settled hang pose turned further about world x
-        a = np.radians(deg) / 2
-        extra = np.asarray([np.cos(a), np.sin(a), 0, 0])
-        w1, x1, y1, z1 = extra
-        w2, x2, y2, z2 = np.asarray(HANG_QUAT) / np.linalg.norm(HANG_QUAT)
-        return np.asarray([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                           w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+        turn = rot.from_axis_angle(np.asarray([1.0, 0.0, 0.0]), np.radians(deg))
+        return np.asarray(rot.mul(turn, np.asarray(HANG_QUAT)))
 
     n = 4
     z_pre = np.zeros((n, L.Z_SIZE), np.float32)
