@@ -26,7 +26,7 @@ def test_release_early_drops_from_above_the_place_and_never_regrips():
     for task in (0, 1, 2, 3):  # pick and place: ... lower (closed), loosen (RELAX), open, retreat
         z = _z_for(task)
         st = S.expert_reset(task, z)._replace(obj=np.int32(0), place_xy=np.asarray([0.38, 0.0], np.float32))
-        wps, hold, tol, n = (np.asarray(x) for x in S.PLANS[task](cfg, z, st))
+        wps, hold, tol, n, _ = (np.asarray(x) for x in S.PLANS[task](cfg, z, st))
         out = np.asarray(release_early(wps, n, 0.05))
         g = wps[:, 7]
         lower = int(np.nonzero(g == S.CLOSED)[0].max())
@@ -108,6 +108,31 @@ def test_waypoint_counts_as_reached_against_the_executed_command():
     np.testing.assert_allclose(b.expert.shift, noted.shift)
 
 
+def test_still_waypoint_is_not_reached_while_the_hand_is_moving():
+    """A waypoint marked ``still`` counts as reached only with the site moved under ``still_speed`` since the last
+    step; an unmarked one is reached at any speed. The unhang marks its approach and its grasp."""
+    cfg = S.ExpertConfig()
+    z = _z_for(7)
+    wps = np.zeros((S.K, 8), np.float32)
+    wps[:, :3] = z[L.EE_POS]  # the hand is at every waypoint
+    hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.004, np.float32), 3
+    still = np.zeros(S.K, bool)
+    still[0] = True
+    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
+    follow = jax.jit(lambda st, z, still: S.follow(cfg, st, *plan, n, z, still)[1])
+    st = S.expert_reset(7, z)
+    coming = st._replace(ee_prev=st.ee_prev - np.asarray([0.003, 0.0, 0.0], np.float32))  # 3 mm in the last step
+    assert int(follow(coming, z, still).idx) == 0, "passed at 3 mm per step: not reached"
+    assert int(follow(coming, z, np.zeros(S.K, bool)).idx) == 1, "unmarked: reached at any speed"
+    s = follow(coming, z, still)  # the hand stayed put for one step: now at rest
+    np.testing.assert_allclose(s.ee_prev, z[L.EE_POS])
+    assert int(follow(s, z, still).idx) == 1
+    # without a still mask (the four-argument plans of callers that have none) nothing waits
+    assert int(jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])(coming, z).idx) == 1
+    unhang = np.asarray(S.PLANS[7](cfg, z, S.expert_reset(7, z))[4])
+    assert unhang[:3].tolist() == [False, True, True]
+
+
 def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
     """The lift after the grasp goes to a height fixed from the cube's start height: with the cube held and
     rising, a height taken from the cube as it is now rose with it (the arm flew to 0.6 m)."""
@@ -161,7 +186,7 @@ def test_stack_lets_go_over_the_cube_centre_frozen_at_the_last_held_step():
     cfg = S.ExpertConfig()
     z = _z_for(2)
     st = S.expert_reset(2, z)._replace(obj=np.int32(0))
-    wps, hold, tol, n = S.PLANS[2](cfg, z, st)
+    wps, hold, tol, n, _ = S.PLANS[2](cfg, z, st)
     g = np.asarray(wps)[:, 7]
     relax = int(np.argmax(g == S.RELAX))
     held = z.copy()

@@ -2,12 +2,14 @@
 
 ``plan(task, obj, place_xy, z)`` gives, for the scene z *now*, a fixed-length list of ``K`` waypoints
 (8-D actions: position, hand quaternion, gripper), a minimum hold per waypoint (control steps), a position
-tolerance per waypoint and the number of valid waypoints; one ``lax.switch`` on the task picks the plan. Waypoints
-are recomputed every step from the current z, so an approach follows an object that moved; the object (which
-cube) and the free table spot for a put-down are fixed at the episode's start.
+tolerance per waypoint, the number of valid waypoints and which waypoints must be reached with the hand at
+rest; one ``lax.switch`` on the task picks the plan. Waypoints are recomputed every step from the current z, so an
+approach follows an object that moved; the object (which cube) and the free table spot for a put-down are fixed at
+the episode's start.
 
 The policy (``expert_step``) holds the current waypoint until the gripper site is within its tolerance and its
-hold time has passed (or ``max_wp_steps`` ran out), then moves on; it reports ``done`` after the last waypoint.
+hold time has passed (and, where marked, the hand is at rest), or ``max_wp_steps`` ran out, then moves on; it
+reports ``done`` after the last waypoint.
 
 Grasp conventions: the hand points down (``DOWN_QUAT``: fingers closing along world y), rotated about z by the
 cube's yaw (taken modulo 90 deg) so the pads meet two faces; the mug is grasped across its body (fingers along the
@@ -70,6 +72,11 @@ class ExpertConfig(NamedTuple):
     settle_steps: int = 12
     # the last waypoint is left only after every object has been at rest this many consecutive steps (``follow``)
     final_steps: int = 5
+    # a waypoint marked ``still`` counts as reached only while the gripper site moved less than this in the last
+    # control step (1 mm per 20 ms step, 5 cm/s). Reached at speed, a waypoint hands the next segment the arm's
+    # momentum: in the loop the unhang's approach and grasp were passed at 6-9 mm per step, and the open fingers
+    # ran into the hanging mug or closed 1 cm off its centre (experiments/RESULTS.md)
+    still_speed: float = 0.001
 
 
 class ExpertState(NamedTuple):
@@ -96,6 +103,8 @@ class ExpertState(NamedTuple):
     # the hand's yaw for grasping the chosen cube, from the cube's yaw at the episode's start (modulo 90 deg): a
     # stack turns the hand from it (``stack_place_quat``)
     grasp_yaw: jax.Array
+    # [3] the gripper site at the last step (``follow`` writes it): the hand's speed for ``still`` waypoints
+    ee_prev: jax.Array
 
     def executed(self, proposed, executed) -> "ExpertState":
         """This state told what was executed instead of its proposal (any batch shape): ``shift = (executed -
@@ -140,12 +149,15 @@ def _wp(pos, quat, g):
     return jnp.concatenate([pos, quat, jnp.asarray([g], pos.dtype)])
 
 
-def _pad(wps, hold, tol):
+def _pad(wps, hold, tol, still=()):
+    """(waypoints [K, 8], hold [K], tol [K], n, still [K]): the plan padded to ``K`` with its last waypoint;
+    ``still`` lists the waypoints that count as reached only with the hand at rest (``follow``)."""
     n = len(wps)
     w = jnp.stack(wps + [wps[-1]] * (K - n))
     h = jnp.asarray(hold + [0] * (K - n), jnp.int32)
     t = jnp.asarray(tol + [1.0] * (K - n), jnp.float32)
-    return w, h, t, jnp.int32(n)
+    s = jnp.asarray([i in still for i in range(K)], bool)
+    return w, h, t, jnp.int32(n), s
 
 
 def held_offset(z, held_pos):
@@ -189,7 +201,8 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat
     ]
     hold = [0, 3, cfg.grip_steps, 0, 0, 2, 2, 3, cfg.relax_steps, cfg.grip_steps, 0]
     tol = [0.01, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.005, 1.0, 1.0, 0.02]
-    return wps, hold, tol
+    # at rest: above the cube before descending, at the grasp before closing, at the place before loosening
+    return wps, hold, tol, (0, 1, 7)
 
 
 def _plan_into_bowl(cfg, z, st):
@@ -249,7 +262,7 @@ def _drawer_plan(cfg, z, target_opening):
         _wp(goal, q, OPEN),
         _wp(goal.at[2].add(0.1), q, OPEN),
     ]
-    return _pad(wps, [0, 3, cfg.grip_steps, 3, cfg.grip_steps, 0], [0.01, 0.004, 1.0, 0.006, 1.0, 0.02])
+    return _pad(wps, [0, 3, cfg.grip_steps, 3, cfg.grip_steps, 0], [0.01, 0.004, 1.0, 0.006, 1.0, 0.02], still=(0, 1))
 
 
 def _plan_open(cfg, z, st):
@@ -395,7 +408,9 @@ def _plan_unhang(cfg, z, st):
     ]
     hold = [0, 0, 3, cfg.grip_steps, 3, UNHANG_TURN_STEPS, 2, 2, 0, 10, 3, cfg.grip_steps, 0]
     tol = [0.03, 0.01, 0.004, 1.0, 0.004, 0.004, 0.004, 0.005, 0.015, 0.015, 0.004, 1.0, 0.02]
-    return _pad(wps, hold, tol)
+    # the approach and the grasp are left with the hand at rest: the fingers come down beside the hanging mug along
+    # its axis, and a hand still moving from the last segment hit it or closed off its centre of mass
+    return _pad(wps, hold, tol, still=(1, 2))
 
 
 PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_open, _plan_close, _plan_hang,
@@ -403,7 +418,7 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
 
 
 def plan(cfg: ExpertConfig, st: ExpertState, z):
-    """(waypoints [K, 8], hold [K], tol [K], n) for one workspace: the plan of ``st.task`` for the scene ``z`` as it
+    """(waypoints [K, 8], hold [K], tol [K], n, still [K]) for one workspace: the plan of ``st.task`` for the scene ``z`` as it
     is now, with what was fixed at the episode's start read from ``st`` (the cube, the put-down spot, the mug's
     start orientation, the cube's start height)."""
     branches = [lambda z, st, f=f: f(cfg, z, st) for f in PLANS]
@@ -445,10 +460,11 @@ def expert_reset(task, z) -> ExpertState:
         obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
         grip_xy=jnp.where(obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(jnp.float32),
         grasp_yaw=_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))).astype(jnp.float32),
+        ee_prev=z[L.EE_POS].astype(jnp.float32),
     )
 
 
-def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
+def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z, still=None):
     """Hold the current waypoint of a plan until reached (and held), then move on: (action [8], next state).
 
     The last waypoint is left (``done``) only after every object has been at rest for ``final_steps`` consecutive
@@ -463,24 +479,31 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z):
     ``max_wp_steps``, and the episode times out exactly when the correction is right.
 
     While the commanded grip is closed or loosened (the hand holds the chosen cube) the cube's centre is recorded
-    in ``st.grip_xy``; it stays frozen once the hand opens (a stack lets go over it)."""
+    in ``st.grip_xy``; it stays frozen once the hand opens (a stack lets go over it).
+
+    A waypoint marked in ``still`` (``[K]`` bool, the plan's last entry; None: none) counts as reached only while
+    the site moved less than ``cfg.still_speed`` since the last step: passed at speed, the next segment starts
+    with the arm's momentum in the old direction."""
     i = jnp.minimum(st.idx, K - 1)
     action = wps[i]
-    err = jnp.linalg.norm(z[L.EE_POS] - (action[:3] + st.shift))
+    ee = z[L.EE_POS]
+    err = jnp.linalg.norm(ee - (action[:3] + st.shift))
     t_wp = st.t_wp + 1
     at_rest = (z[L.A_AT_REST] > 0.5) & (z[L.B_AT_REST] > 0.5) & (z[L.MUG_AT_REST] > 0.5)
     rest_t = jnp.where(at_rest, st.rest_t + 1, 0)
-    reached = (err < tol[i]) & ((rest_t >= cfg.final_steps) | (st.idx < n - 1))
+    slow = jnp.linalg.norm(ee - st.ee_prev.astype(ee.dtype)) < cfg.still_speed
+    calm = True if still is None else (slow | ~still[i])
+    reached = (err < tol[i]) & calm & ((rest_t >= cfg.final_steps) | (st.idx < n - 1))
     advance = (t_wp >= hold[i]) & (reached | (t_wp >= cfg.max_wp_steps))
     idx = jnp.where(advance, jnp.minimum(st.idx + 1, n), st.idx)
     cube_xy = jnp.where(st.obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(st.grip_xy.dtype)
     grip_xy = jnp.where(action[7] >= 0.5, cube_xy, st.grip_xy)
     nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n), rest_t=rest_t,
-                      grip_xy=grip_xy)
+                      grip_xy=grip_xy, ee_prev=ee.astype(st.ee_prev.dtype))
     return action, nxt
 
 
 def expert_step(cfg: ExpertConfig, st: ExpertState, z):
     """(action [8], next state). The action holds the current waypoint; ``done`` after the last one."""
-    wps, hold, tol, n = plan(cfg, st, z)
-    return follow(cfg, st, wps, hold, tol, n, z)
+    wps, hold, tol, n, still = plan(cfg, st, z)
+    return follow(cfg, st, wps, hold, tol, n, z, still)
