@@ -78,6 +78,10 @@ def summarize(r: dict) -> None:
             mp = m & (r["prev_task"] == p)
             parts.append(f"{'fresh' if p < 0 else NAMES[p]} {r['success'][mp].mean():.0%} ({mp.sum()})")
         print(f"  {NAMES[t]}: {r['success'][m].mean():.1%} ({m.sum()}) | " + ", ".join(parts))
+    per_task = [r["success"][r["task"] == t].mean() for t in range(8) if (r["task"] == t).any()]
+    n, k = len(r["task"]), int(r["intervention"].sum())
+    print(f"episodes {n}, mean of the per-task rates {np.mean(per_task):.1%}, scene recoveries after {k} "
+          f"({k / max(n, 1):.2%})")
 
 
 def _tilt_deg(q):

@@ -23,8 +23,9 @@ def expert_eval(sim):
 
 # Measured below the 95 % bar on an H100 (experiments/RESULTS.md, 4096 fresh layouts, fifth session): stack 94.6 %
 # and unhang 90.8 %. The seventh session's fixes (stack's release, the mug's put-down spot) read 94.5 % (256) and
-# 99.5 % (192) on CPU, not yet on the GPU. 3 layouts pass or fail by chance (and flip with any change to the compiled
-# program). Not strict: a pass is no news.
+# 99.5 % (192) on CPU; with the eighth session's still waypoints, 97.3 % (256) and 97.9 % (96); none of it on the
+# GPU yet. 3 layouts pass or fail by chance (and flip with any change to the compiled program). Not strict: a pass
+# is no news.
 KNOWN_BELOW_BAR = {2: "stack expert 94.6 % on 4096 (below the 95 % bar; open work in the agentic-loop issue)",
                    7: "unhang expert 90.8 % on 4096 before the put-down fix (GPU not re-measured)"}
 
