@@ -418,9 +418,9 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
 
 
 def plan(cfg: ExpertConfig, st: ExpertState, z):
-    """(waypoints [K, 8], hold [K], tol [K], n, still [K]) for one workspace: the plan of ``st.task`` for the scene ``z`` as it
-    is now, with what was fixed at the episode's start read from ``st`` (the cube, the put-down spot, the mug's
-    start orientation, the cube's start height)."""
+    """(waypoints [K, 8], hold [K], tol [K], n, still [K]) for one workspace: the plan of ``st.task`` for the
+    scene ``z`` as it is now, with what was fixed at the episode's start read from ``st`` (the cube, the put-down
+    spot, the mug's start orientation, the cube's start height)."""
     branches = [lambda z, st, f=f: f(cfg, z, st) for f in PLANS]
     return jax.lax.switch(jnp.clip(st.task, 0, len(PLANS) - 1), branches, z, st)
 
