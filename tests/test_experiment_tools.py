@@ -78,3 +78,16 @@ def test_loop_failures_explain_counts_twisted_mugs(capsys):
     assert "after unhang_mug" in out[2] and "ended on the tree" in out[2]
     assert out[-1].startswith("  on the tree at the end: 3 of 3; started >= 15 deg from the settled tilt: 1")
     assert "within: 2" in out[-1]
+
+
+def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
+    """The summary's last line (quoted in RESULTS.md): episodes, the mean of the per-task rates (tasks that
+    occurred), and the recoveries."""
+    lf = _load("loop_failures")
+    capsys.readouterr()
+    # unhang 1 of 2, stack 2 of 2, cube into bowl 0 of 1: per-task mean (0.5 + 1 + 0) / 3; one recovery in 5
+    r = {"task": np.asarray([7, 7, 2, 2, 0]), "success": np.asarray([True, False, True, True, False]),
+         "prev_task": np.asarray([-1, 7, -1, 2, -1]), "intervention": np.asarray([False, False, False, True, False])}
+    lf.summarize(r)
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last == "episodes 5, mean of the per-task rates 50.0%, scene recoveries after 1 (20.00%)"
