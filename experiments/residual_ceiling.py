@@ -10,6 +10,10 @@ the end of the episode (the policy's done or the task's time limit), three rows 
   jitter): the best a position-only residual can do; noise and the premature release stay;
 - ``offset cancelled, no early release``: also without the premature release (a residual would need the whole
   gripper range to undo it; the default residual moves the gripper command by at most 0.05).
+- with ``--explore-scales 1,6``: ``base, collection noise x k``, the base policy with the noise the training loop
+  adds while collecting before the actor has learnt anything: ``u = tanh(N(0, (k * fixed_std)^2))`` per
+  dimension, combined as the learner does (``findjax.rl.redq.combine_actions``, the presets' residual scale and
+  fixed std). ``hparams.explore_scale = k`` widens it; this row says what that costs the episodes themselves.
 
 The corrected rows tell the base policy what was executed (``BaseState.executed``), as the training loop does, so
 its waypoints count as reached where the arm reached the corrected command. Runs one task's episodes at a time on
@@ -31,21 +35,27 @@ from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
 from findjax.agent.loop import TIME_LIMIT
 from findjax.policy.base import Imperfection, make_base_policy
+from findjax.policy.scripted import ExpertConfig
+from findjax.rl import config as rl_config
+from findjax.rl.redq import combine_actions
 from findjax.sim.layouts import sample_layout
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
+from findjax.train.config import RESIDUAL_LEARNER
 
 ROWS = (("base", Imperfection(), 0.0), ("offset cancelled", Imperfection(), 1.0),
         ("offset cancelled, no early release", Imperfection(early_release=(0.0,) * 8), 1.0))
 
 
-def make_run(ws: Workspace, task: int, n: int, imp: Imperfection):
-    """``run(key, cancel) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1] scales the oracle's
-    correction (traced: one program for both)."""
-    reset, act = make_base_policy(imp)
+def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: ExpertConfig = ExpertConfig()):
+    """``run(key, cancel, noise) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1] scales the
+    oracle's correction, ``noise`` the collection noise's std in the actor's units (0: none); both traced."""
+    reset, act = make_base_policy(imp, expert)
     T = TIME_LIMIT[task]
+    space = rl_config.ee_pose_space(pos_low=ws.config.ee_low, pos_high=ws.config.ee_high)
+    scale = float(rl_config.default_hparams().residual_scale)
 
-    def run(key, cancel):
+    def run(key, cancel, noise):
         k_lay, k_pol, k_run = jax.random.split(key, 3)
         lay = jax.vmap(lambda k: sample_layout(k, TASK_LAYOUTS[task]))(jax.random.split(k_lay, n))
         sim = jax.vmap(ws.init)(lay)
@@ -56,8 +66,11 @@ def make_run(ws: Workspace, task: int, n: int, imp: Imperfection):
         def body(c, k):
             sim, st, ended, length = c
             z = jax.vmap(ws.scene_state)(sim)
-            proposed, st2 = jax.vmap(act)(st, z, jax.random.split(k, n))
+            k_act, k_u = jax.random.split(k)
+            proposed, st2 = jax.vmap(act)(st, z, jax.random.split(k_act, n))
             a = proposed.at[:, :3].add(-cancel * st.offset)
+            u = jnp.tanh(noise * jax.random.normal(k_u, a.shape))
+            a = jnp.where(noise > 0, combine_actions(space, a, u, scale), a)  # noise 0: the rows as before
             st2 = st2.executed(proposed, a)
             a = jnp.where(ended[:, None], sim.last_action, a)  # a finished episode holds its last action
             st2 = jax.tree.map(lambda x, y: jnp.where(ended.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), st, st2)
@@ -78,21 +91,31 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", default="0,1,2,3,4,5,6,7", help="task ids or names, comma-separated")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--explore-scales", default="", help="comma-separated k: add a row of the base policy with "
+                   "the training loop's collection noise at hparams.explore_scale = k (e.g. 1,6)")
+    p.add_argument("--still-speed", type=float, default=ExpertConfig().still_speed,
+                   help="metres per step under which a still waypoint counts as reached (ExpertConfig.still_speed; "
+                        "a large value turns the rule off)")
+    p.add_argument("--no-oracle", action="store_true", help="skip the two offset-cancelled rows")
     p.add_argument("--out", default=None, help="JSON with the table")
     a = p.parse_args(argv)
     tasks = [NAMES.index(t) if t in NAMES else int(t) for t in a.tasks.split(",")]
     ws = Workspace()
+    std = RESIDUAL_LEARNER["fixed_std"]  # the presets' exploration std (actor units)
+    rows = [r + (0.0,) for r in (ROWS[:1] if a.no_oracle else ROWS)]
+    rows += [(f"base, collection noise x {k}", Imperfection(), 0.0, float(k) * std)
+             for k in filter(None, a.explore_scales.split(","))]
     table = []
     for task in tasks:
         runs = {}  # rows with the same imperfection share one compiled program (``cancel`` is traced)
-        for name, imp, cancel in ROWS:
+        for name, imp, cancel, noise in rows:
             if imp not in runs:
-                runs[imp] = make_run(ws, task, a.batch, imp)
+                runs[imp] = make_run(ws, task, a.batch, imp, ExpertConfig(still_speed=a.still_speed))
             run = runs[imp]
             t0 = time.perf_counter()
             succ, lens = [], []
             for r in range(a.repeats):
-                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel))
+                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, noise))
                 succ.append(np.asarray(s)[np.asarray(f)])
                 lens.append(np.asarray(n))
             s, n = np.concatenate(succ), np.concatenate(lens)

@@ -91,3 +91,45 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
     lf.summarize(r)
     last = capsys.readouterr().out.splitlines()[-1]
     assert last == "episodes 5, mean of the per-task rates 50.0%, scene recoveries after 1 (20.00%)"
+
+
+def test_residual_probe_problem_base_expert_and_waypoints():
+    """experiments/residual_probe.py's problem (Training section 6 of RESULTS.md): the biased base succeeds on
+    part of the episodes, the unbiased command on nearly all; with ``approach`` the first waypoint (above the
+    object) ends no episode, and a grasp happens only at the second."""
+    import jax
+    import jax.numpy as jnp
+
+    probe = _load("residual_probe")
+    A, space, new_episode, base_action, expert_action, obs, step = probe.make_probe(
+        0, 0.012, True, True, gain=0.15, t_max=100)
+    assert A == 3 and space.dim == 3 and obs(new_episode(jax.random.PRNGKey(0))).shape == (9,)
+    n = 256
+
+    @jax.jit
+    def rollout(key, expert):
+        eps = jax.vmap(new_episode)(jax.random.split(key, n))
+
+        def body(c, k):
+            eps, alive, succ, grasp_phase = c
+            act = jnp.where(expert, jax.vmap(expert_action)(eps, jax.random.split(k, n)),
+                            jax.vmap(base_action)(eps))
+            nxt, r, d = jax.vmap(step)(eps, act, jax.random.split(jax.random.fold_in(k, 1), n))
+            ended = alive & d & (nxt["t"] < 100)  # a grasp, not the time limit
+            grasp_phase = grasp_phase & jnp.all(jnp.where(ended, eps["phase"] == 1, True))
+            eps = jax.tree.map(lambda x, y: jnp.where(alive.reshape(alive.shape + (1,) * (x.ndim - 1)), y, x),
+                               eps, nxt)
+            return (eps, alive & ~d, succ + alive * r, grasp_phase), None
+
+        init = (eps, jnp.ones(n, bool), jnp.zeros(n), jnp.bool_(True))
+        (eps, alive, succ, grasp_phase), _ = jax.lax.scan(body, init, jax.random.split(key, 100))
+        return jnp.mean(succ), grasp_phase, jnp.mean(eps["phase"] == 1)
+
+    base, base_phase, base_reached = rollout(jax.random.PRNGKey(1), False)
+    expert, expert_phase, _ = rollout(jax.random.PRNGKey(1), True)
+    assert 0.25 < float(base) < 0.75, float(base)
+    assert float(expert) > 0.8 and float(expert) > float(base) + 0.2, (float(expert), float(base))
+    assert bool(base_phase) and bool(expert_phase)  # every grasp happened at the second waypoint
+    assert float(base_reached) > 0.95  # nearly every episode got past the first
+    variants = probe.parse_variants("a:actor_lr=1e-5,bc_weight=1;b")
+    assert variants == [("a", {"actor_lr": 1e-5, "bc_weight": 1.0}), ("b", {})]
