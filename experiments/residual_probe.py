@@ -18,11 +18,9 @@ parts of that setting the learner sees and drops the physics, so a variant can b
   scripted policies' rule for a still waypoint, reached against the executed command); at the grasp waypoint it
   succeeds if the hand is then within ``--tol`` of the object; the episode then ends with reward 1 or 0, or at
   ``--t-max`` steps with 0;
-- optionally ``--turn-dims`` extra action dimensions that do nothing but break the grasp when their executed
-  value leaves [-0.01, 0.01] (the quaternion's role: the base's is right, a turned hand fails); ``--obs-base``
-  puts the base's command in the observation, so the critic sees it too (the actor always does); ``--demos N``
-  records N episodes of the unbiased command into an offline buffer, their base actions those of the base at the
-  same states, for ``hparams.offline_fraction`` of every batch and the BC term (``hparams.bc_weight``);
+- ``--obs-base`` puts the base's command in the observation, so the critic sees it too (the actor always does);
+  ``--demos N`` records N episodes of the unbiased command into an offline buffer, their base actions those of
+  the base at the same states, for ``hparams.offline_fraction`` of every batch and the BC term (``hparams.bc_weight``);
 - the learner: findjax's REDQ residual (10 heads, LayerNorm critics, the presets' fixed std 0.05, no entropy
   term) on the identity encoder of ``[object - hand, hand]``, the critic gate, ``--utd`` critic updates per
   vectorised step of ``--envs`` episodes in parallel; episodes reset on the spot (the loop's next task).
@@ -54,7 +52,6 @@ GAIN, MAX_MOVE, NOISE = 0.15, 0.02, 0.001
 GRASP_DIST, STILL = 0.003, 0.001
 T_MAX = 100
 BOX = 0.3                        # action box half-width per position axis (delta_range = BOX)
-TURN_LIMIT = 0.01
 APPROACH_HEIGHT = 0.06           # --approach: the base first goes 6 cm above the object (a waypoint the critic
                                  # can tell apart from the grasp only by the command itself)
 
@@ -80,9 +77,9 @@ DEFAULT_VARIANTS = ("preset:actor_lr=1e-6;"
                     "x6_a1e4:actor_lr=1e-4,explore_scale=6")
 
 
-def make_probe(turn_dims: int, tol: float, approach: bool, obs_base: bool, gain: float = GAIN,
-               t_max: int = T_MAX):
-    A = 3 + turn_dims
+def make_probe(tol: float, approach: bool, obs_base: bool, gain: float = GAIN, t_max: int = T_MAX):
+    """The problem's pure functions: ``(space, new_episode(key), base_action(ep), expert_action(ep, key),
+    obs(ep), step(ep, a, key) -> (ep, reward, done))``, one episode each (vmap them)."""
     bias = jnp.asarray(BIAS, jnp.float32)
     above = jnp.asarray((0.0, 0.0, APPROACH_HEIGHT if approach else 0.0), jnp.float32)
 
@@ -96,35 +93,31 @@ def make_probe(turn_dims: int, tol: float, approach: bool, obs_base: bool, gain:
         return dict(o=o, w=o + bias + j, p=p, t=jnp.int32(0), phase=jnp.int32(0 if approach else 1))
 
     def base_action(ep):
-        target = ep["w"] + jnp.where(ep["phase"] == 0, above, 0.0)
-        return jnp.concatenate([target, jnp.zeros((turn_dims,))])
+        return ep["w"] + jnp.where(ep["phase"] == 0, above, 0.0)
 
     def expert_action(ep, key):  # the base without its bias and jitter, 1 mm of command noise
-        target = ep["o"] + jnp.where(ep["phase"] == 0, above, 0.0) + 0.001 * jax.random.normal(key, (3,))
-        return jnp.concatenate([target, jnp.zeros((turn_dims,))])
+        return ep["o"] + jnp.where(ep["phase"] == 0, above, 0.0) + 0.001 * jax.random.normal(key, (3,))
 
     def obs(ep):
         parts = [ep["o"] - ep["p"], ep["p"]]
         if obs_base:  # the base's command in the observation: the critic then sees it too
-            parts.append(base_action(ep)[:3] - ep["p"])
+            parts.append(base_action(ep) - ep["p"])
         return jnp.concatenate(parts)
 
     def step(ep, a, key):
-        move = jnp.clip(gain * (a[:3] - ep["p"]), -MAX_MOVE, MAX_MOVE)
+        move = jnp.clip(gain * (a - ep["p"]), -MAX_MOVE, MAX_MOVE)
         p = ep["p"] + move + NOISE * jax.random.normal(key, (3,))
         speed = jnp.linalg.norm(p - ep["p"])
         t = ep["t"] + 1
-        reached = (jnp.linalg.norm(p - a[:3]) < GRASP_DIST) & (speed < STILL)
+        reached = (jnp.linalg.norm(p - a) < GRASP_DIST) & (speed < STILL)
         grasp = reached & (ep["phase"] == 1)
-        turned = jnp.any(jnp.abs(a[3:]) > TURN_LIMIT) if turn_dims else jnp.bool_(False)
-        success = grasp & (jnp.linalg.norm(p - ep["o"]) < tol) & ~turned
+        success = grasp & (jnp.linalg.norm(p - ep["o"]) < tol)
         done = grasp | (t >= t_max)
         phase = jnp.where(reached, 1, ep["phase"])
         return dict(ep, p=p, t=t, phase=phase), success.astype(jnp.float32), done
 
-    space = config.box_space((-BOX,) * 3 + (-1.0,) * turn_dims, (BOX,) * 3 + (1.0,) * turn_dims,
-                             (BOX,) * 3 + (0.05,) * turn_dims)
-    return A, space, new_episode, base_action, expert_action, obs, step
+    space = config.box_space((-BOX,) * 3, (BOX,) * 3)  # delta_range: half the box, BOX per axis
+    return space, new_episode, base_action, expert_action, obs, step
 
 
 def main(argv=None) -> int:
@@ -139,7 +132,6 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--warmup", type=float, default=2000, help="critic updates before the actor moves "
                    "(hparams.actor_warmup unless a variant sets it)")
-    p.add_argument("--turn-dims", type=int, default=0)
     p.add_argument("--approach", action="store_true", help="two waypoints: above the object, then at it")
     p.add_argument("--obs-base", action="store_true", help="append the base's command (relative to the hand) to "
                    "the observation, so the critic sees it too (the actor always does)")
@@ -155,8 +147,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="JSON of every variant's curve")
     a = p.parse_args(argv)
 
-    A, space, new_episode, base_action, expert_fn, obs_fn, step_fn = make_probe(
-        a.turn_dims, a.tol, a.approach, a.obs_base, a.gain, a.t_max)
+    space, new_episode, base_action, expert_fn, obs_fn, step_fn = make_probe(
+        a.tol, a.approach, a.obs_base, a.gain, a.t_max)
     cfg = config.LearnerConfig(action_space=space, encoder="identity", obs_dim=9 if a.obs_base else 6,
                                proprio_dim=0, lang_dim=0,
                                hidden=(a.hidden, a.hidden), num_q=10, num_min_q=2, utd=a.utd,
@@ -189,8 +181,8 @@ def main(argv=None) -> int:
             return s, m["q_mean"]
 
         ls, q = jax.lax.cond(ready, upd, lambda s: (s, jnp.float32(0.0)), ls)
-        return (ls, buf, demos, eps), (q, jnp.linalg.norm(a_exec[:, :3] - ab[:, :3], axis=-1).mean(),
-                                jnp.mean(info.accepted), jnp.mean(jnp.abs(info.u)), jnp.sum(r), jnp.sum(d))
+        return (ls, buf, demos, eps), (q, jnp.linalg.norm(a_exec - ab, axis=-1).mean(),
+                                        jnp.mean(info.accepted), jnp.mean(jnp.abs(info.u)), jnp.sum(r), jnp.sum(d))
 
     @jax.jit
     def train_chunk(carry, key, hp):
@@ -206,7 +198,7 @@ def main(argv=None) -> int:
             a_exec, info = policy.act(params, o, None, None, ab, k, hp, False)
             a_exec = jnp.where(use_residual, a_exec, ab)
             nxt, r, d = jax.vmap(step_fn)(eps, a_exec, jax.random.split(k, a.eval_episodes))
-            corr = corr + jnp.sum(alive * jnp.linalg.norm(a_exec[:, :3] - ab[:, :3], axis=-1))
+            corr = corr + jnp.sum(alive * jnp.linalg.norm(a_exec - ab, axis=-1))
             acc = acc + jnp.sum(alive * (info.accepted & use_residual))
             succ = succ + alive * r
             eps = jax.tree.map(lambda x, y: jnp.where(alive.reshape(alive.shape + (1,) * (x.ndim - 1)) > 0, y, x),
@@ -221,8 +213,9 @@ def main(argv=None) -> int:
 
     @jax.jit
     def record_demos(key):
-        """``--demos`` expert episodes per env slot, their base actions those of the base at the same state (the
-        simulator's relabelling at the demonstrator's phase); every step a transition, as online."""
+        """``--demos`` episodes of the unbiased command, every step a transition as online, their base actions
+        those of the base at the same state and phase (the simulator's relabelling at the demonstrator's phase).
+        -> (buffer, the demonstrations' success rate)."""
         buf = replay.init(spec, max(1, a.demos * a.t_max))
         if a.demos == 0:
             return buf, jnp.float32(0.0)
@@ -253,7 +246,7 @@ def main(argv=None) -> int:
               f"{float(demo_success):.3f}", flush=True)
     results = {}
     print(f"probe: bias {np.linalg.norm(BIAS) * 100:.2f} cm, jitter {JITTER * 100:.1f} cm/axis, tol "
-          f"{a.tol * 100:.1f} cm, gain {a.gain}, time limit {a.t_max}, turn dims {a.turn_dims}, approach "
+          f"{a.tol * 100:.1f} cm, gain {a.gain}, time limit {a.t_max}, approach "
           f"{a.approach}, base in obs {a.obs_base}; "
           f"{a.envs} envs, UTD {a.utd}, actor every "
           f"{a.actor_every}, batch {a.batch}, hidden {a.hidden}x2, {a.steps} steps per variant", flush=True)

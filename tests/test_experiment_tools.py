@@ -95,41 +95,43 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
 
 def test_residual_probe_problem_base_expert_and_waypoints():
     """experiments/residual_probe.py's problem (Training section 6 of RESULTS.md): the biased base succeeds on
-    part of the episodes, the unbiased command on nearly all; with ``approach`` the first waypoint (above the
-    object) ends no episode, and a grasp happens only at the second."""
+    part of the episodes, the unbiased command on nearly all; ``approach`` adds a waypoint 6 cm above the
+    object, which the hand must reach before the grasp (longer episodes, the same kind of outcome); ``obs_base``
+    appends the base's command to the observation."""
     import jax
     import jax.numpy as jnp
 
     probe = _load("residual_probe")
-    A, space, new_episode, base_action, expert_action, obs, step = probe.make_probe(
-        0, 0.012, True, True, gain=0.15, t_max=100)
-    assert A == 3 and space.dim == 3 and obs(new_episode(jax.random.PRNGKey(0))).shape == (9,)
-    n = 256
+    n, T = 256, 100
 
-    @jax.jit
-    def rollout(key, expert):
-        eps = jax.vmap(new_episode)(jax.random.split(key, n))
+    def rates(approach):
+        space, new_episode, base_action, expert_action, obs, step = probe.make_probe(
+            0.012, approach, True, gain=0.15, t_max=T)
+        assert space.dim == 3 and obs(new_episode(jax.random.PRNGKey(0))).shape == (9,)
 
-        def body(c, k):
-            eps, alive, succ, grasp_phase = c
-            act = jnp.where(expert, jax.vmap(expert_action)(eps, jax.random.split(k, n)),
-                            jax.vmap(base_action)(eps))
-            nxt, r, d = jax.vmap(step)(eps, act, jax.random.split(jax.random.fold_in(k, 1), n))
-            ended = alive & d & (nxt["t"] < 100)  # a grasp, not the time limit
-            grasp_phase = grasp_phase & jnp.all(jnp.where(ended, eps["phase"] == 1, True))
-            eps = jax.tree.map(lambda x, y: jnp.where(alive.reshape(alive.shape + (1,) * (x.ndim - 1)), y, x),
-                               eps, nxt)
-            return (eps, alive & ~d, succ + alive * r, grasp_phase), None
+        @jax.jit
+        def rollout(key, expert):
+            eps = jax.vmap(new_episode)(jax.random.split(key, n))
 
-        init = (eps, jnp.ones(n, bool), jnp.zeros(n), jnp.bool_(True))
-        (eps, alive, succ, grasp_phase), _ = jax.lax.scan(body, init, jax.random.split(key, 100))
-        return jnp.mean(succ), grasp_phase, jnp.mean(eps["phase"] == 1)
+            def body(c, k):
+                eps, alive, succ, length = c
+                act = jnp.where(expert, jax.vmap(expert_action)(eps, jax.random.split(k, n)),
+                                jax.vmap(base_action)(eps))
+                nxt, r, d = jax.vmap(step)(eps, act, jax.random.split(jax.random.fold_in(k, 1), n))
+                eps = jax.tree.map(lambda x, y: jnp.where(alive.reshape(alive.shape + (1,) * (x.ndim - 1)), y, x),
+                                   eps, nxt)
+                return (eps, alive & ~d, succ + alive * r, length + alive), None
 
-    base, base_phase, base_reached = rollout(jax.random.PRNGKey(1), False)
-    expert, expert_phase, _ = rollout(jax.random.PRNGKey(1), True)
-    assert 0.25 < float(base) < 0.75, float(base)
-    assert float(expert) > 0.8 and float(expert) > float(base) + 0.2, (float(expert), float(base))
-    assert bool(base_phase) and bool(expert_phase)  # every grasp happened at the second waypoint
-    assert float(base_reached) > 0.95  # nearly every episode got past the first
+            init = (eps, jnp.ones(n, bool), jnp.zeros(n), jnp.zeros(n))
+            (_, alive, succ, length), _ = jax.lax.scan(body, init, jax.random.split(key, T))
+            return jnp.mean(succ), jnp.mean(length), jnp.mean(alive)
+
+        return [[float(x) for x in rollout(jax.random.PRNGKey(1), e)] for e in (False, True)]
+
+    (base, base_len, _), (expert, expert_len, _) = rates(False)
+    (base2, base2_len, unfinished), _ = rates(True)
+    assert 0.25 < base < 0.75 and 0.25 < base2 < 0.75, (base, base2)
+    assert expert > 0.8 and expert > base + 0.2, (expert, base)
+    assert base2_len > base_len + 5 and unfinished == 0.0, (base_len, base2_len, unfinished)
     variants = probe.parse_variants("a:actor_lr=1e-5,bc_weight=1;b")
     assert variants == [("a", {"actor_lr": 1e-5, "bc_weight": 1.0}), ("b", {})]
