@@ -77,6 +77,22 @@ def test_round_trip_with_like_bit_identical(tmp_path):
     assert back["learner"].step == 123456789012 and isinstance(back["learner"].step, int)
 
 
+def test_restored_like_an_uncommitted_state_reuses_the_compiled_program(tmp_path):
+    """jit keys its cache on committedness: restoring ``init``'s uncommitted arrays as committed ones made a resumed
+    training run retrace its chunk. Uncommitted in, uncommitted out; committed (explicitly placed) stays so."""
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "n": jnp.int32(4), "key": jax.random.key(1),
+             "placed": jax.device_put(jnp.ones(2), jax.devices()[0])}
+    assert not state["w"].committed and state["placed"].committed
+    C.save_checkpoint(tmp_path / "c.npz", state)
+    back, _ = C.load_checkpoint(tmp_path / "c.npz", like=state)
+    assert [x.committed for x in jax.tree.leaves(back)] == [x.committed for x in jax.tree.leaves(state)]
+    step = jax.jit(lambda s: {**s, "w": s["w"] * 2, "n": s["n"] + 1})
+    step(state)
+    step(back)
+    assert step._cache_size() == 1
+    same_bits(back, state)
+
+
 def test_round_trip_without_like(tmp_path):
     tree = make_tree()
     C.save_checkpoint(tmp_path / "c.npz", tree)

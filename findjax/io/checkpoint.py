@@ -5,7 +5,8 @@ One checkpoint is one ``.npz`` file: every leaf is an ``.npy`` member (``leaf_00
 user's ``meta``. It is loaded with ``np.load(allow_pickle=False)``; nothing in the file is imported or executed.
 
 Leaves, all restored bit for bit:
-- jax arrays (restored as jax arrays, on ``like``'s sharding when a ``like`` template is given) and numpy arrays;
+- jax arrays (restored as jax arrays, on ``like``'s sharding and as committed as ``like``'s leaf when a ``like``
+  template is given) and numpy arrays;
 - typed PRNG keys (``jax.random.key``): their ``jax.random.key_data`` and the impl name, re-wrapped with
   ``jax.random.wrap_key_data``; raw uint32 keys (``jax.random.PRNGKey``) are ordinary arrays;
 - dtypes numpy cannot store without pickle (bfloat16, float8, int4 ...) are stored as raw unsigned views;
@@ -408,6 +409,11 @@ def _restore_like(path: Path, npz, manifest: dict, like):
 
 def _place(v, like_leaf):
     jax = _jax()
+    if _is_jax_array(like_leaf) and not like_leaf.committed:
+        # an uncommitted template (the default device, as `init` returns it) gives an uncommitted array: jit keys
+        # its cache on committedness, so a committed copy would retrace and recompile every program it meets (a
+        # resumed CPU training run spent 97 s re-tracing its chunk, ~8 s to run)
+        return v if _is_jax_array(v) and not v.committed else jax.numpy.asarray(v)
     sharding = getattr(like_leaf, "sharding", None)
     if sharding is not None and (_is_jax_array(like_leaf) or isinstance(like_leaf, jax.ShapeDtypeStruct)):
         return jax.device_put(v, sharding)

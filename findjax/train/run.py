@@ -97,9 +97,12 @@ def resolve_run(preset: str = "cpu", overrides: Mapping | Sequence[str] | None =
 class Trainer:
     """The compiled programs of one run (shared by runs of the same static configuration, e.g. in tests)."""
 
-    def __init__(self, res: Resolved, num_members: int):
+    def __init__(self, res: Resolved, num_members: int, eval_horizon: int | None = None):
+        """``eval_horizon`` cuts every independent-evaluation episode at that many steps instead of its task's time
+        limit (``findjax.agent.loop.TIME_LIMIT``, up to 400): for tests of the run's plumbing, where an evaluation
+        of full length is most of a tiny run's time. Results of such a trainer are not the policy's success."""
         cfg = res.train
-        self.cfg, self.run_cfg, self.S = cfg, res.run, num_members
+        self.cfg, self.run_cfg, self.S, self.eval_horizon = cfg, res.run, num_members, eval_horizon
         self.ws = ws = Workspace(cfg.sim)
         init, chunk = make_train(cfg, ws)
         self.init = jax.jit(jax.vmap(init))
@@ -114,12 +117,29 @@ class Trainer:
 
         self.evaluate = None  # run.eval_rollouts = 0: no independent evaluation (nothing traced or compiled)
         if res.run.eval_rollouts > 0:
-            evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn)
+            evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn,
+                                      horizon=eval_horizon)
             self.evaluate = jax.jit(jax.vmap(evaluate))
         window = cfg.window
         self.curriculum_from = jax.jit(jax.vmap(
             lambda s, f: C.init_from_outcomes(s, f, num_scopes=cfg.num_workspaces if cfg.per_workspace_history
                                               else 1, window=window)))
+
+
+def _run_evaluator(tr: Trainer, res: Resolved, num_members: int):
+    """The independent evaluator a run uses: none when ``run.eval_rollouts`` is 0, whatever the trainer holds; a
+    shared trainer (tests) must have been built for the run's train configuration, members and evaluation size."""
+    if tr.cfg != res.train:
+        raise ValueError("trainer: built for another train configuration than the run's")
+    if tr.S != num_members:
+        raise ValueError(f"trainer: built for {tr.S} members, the run has {num_members}")
+    if res.run.eval_rollouts == 0:
+        return None
+    if tr.evaluate is None or tr.run_cfg.eval_rollouts != res.run.eval_rollouts:
+        have = 0 if tr.evaluate is None else tr.run_cfg.eval_rollouts
+        raise ValueError(f"trainer: its evaluator runs {have} rollouts per task, the run asks "
+                         f"run.eval_rollouts={res.run.eval_rollouts}")
+    return tr.evaluate
 
 
 def _flat(rec: Mapping, prefix: str = "") -> dict:
@@ -248,6 +268,8 @@ def run(
 ) -> dict:
     """Run (or resume) a training run into the folder ``out``; returns the summary.
 
+    ``trainer``: compiled programs to reuse (tests share one between runs); it must have been built for this
+    run's train configuration, members and ``run.eval_rollouts``, else ValueError before anything is written.
     ``stop_after_chunks`` stops early after that many chunks of this call (tests); the run stays resumable.
     ``deadline``: a ``time.monotonic()`` value (the command line sets it from ``--time-budget`` when it starts);
     no chunk starts that would end, with its evaluation if one is due, later than ``deadline - final_reserve_s``,
@@ -258,6 +280,8 @@ def run(
     """
     res = resolve_run(preset, overrides)
     rows, hp, lp = members_of(res, variants)
+    tr = trainer or Trainer(res, len(rows))
+    evaluate = _run_evaluator(tr, res, len(rows))  # before anything is written
     outdir = pathlib.Path(out)
     cfg_path = outdir / "config.json"
     ckpts = CheckpointManager(outdir / "checkpoints", keep=res.run.keep_checkpoints)
@@ -266,7 +290,6 @@ def run(
         raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
     if resume and not cfg_path.exists():
         raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
-    tr = trainer or Trainer(res, len(rows))
     offline, demo_info = None, None
     if uses_demos(res.run):
         if resume and latest is not None and cfg_path.exists():
@@ -322,10 +345,10 @@ def run(
     evals_log = MetricLogger(outdir / "evals.jsonl", resume_step=resume_step)
 
     def do_eval(st, index: int, online: int):
-        if tr.evaluate is None:
+        if evaluate is None:
             return None, []
         t0 = time.perf_counter()
-        r = tr.evaluate(_fold(eval_keys, index), st.learner.params, hp)
+        r = evaluate(_fold(eval_keys, index), st.learner.params, hp)
         rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
         dt = time.perf_counter() - t0
         recs = []

@@ -1,0 +1,37 @@
+"""The tiny training run the tests of findjax.train share (test_train.py, test_train_resume.py), and helpers."""
+import json
+import os
+
+# small enough to compile once and run in seconds: 4 workspaces, chunks of 100 steps, a tiny learner
+TINY = [
+    "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=800", "run.checkpoint_every=1",
+    "train.num_workspaces=4", "train.chunk_steps=100", "train.min_online=64",
+    "train.learner.hidden=[32,32]", "train.learner.batch_size=32", "train.learner.utd=2",
+    "train.learner.actor_every=2", "train.offline_capacity=4096",
+]
+# (an offline buffer of one size for every run here, with demonstrations or without: one chunk program)
+
+# the resume test's killed process runs without the independent evaluation: it traces only the chunk
+NO_EVAL = TINY + ["run.eval_rollouts=0", "run.eval_every=0"]
+
+# These tests check a run's plumbing (schedules, files, resume, budgets), not the policy: their evaluations stop
+# every episode after EVAL_HORIZON steps, an eighth of the longest time limit (on 2 cores a full-length evaluation
+# of 8 episodes took 27 s, most of a tiny run). The full-length evaluator is tested in test_agent_loop.py.
+EVAL_HORIZON = 50
+
+
+def make_trainer():
+    from findjax.train import run
+
+    return run.Trainer(run.resolve_run("cpu", TINY), 1, eval_horizon=EVAL_HORIZON)
+
+
+def records(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def subprocess_env():
+    env = dict(os.environ)  # the parent's XLA flags and compilation cache (conftest.py)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
