@@ -82,10 +82,12 @@ def sim():
 
 # ----------------------------------------------------------------------------- scheduling
 # The suite runs in 2 processes (pytest-xdist, --dist loadfile: a file's tests stay in one process and share its
-# compiled programs). Files are handed out in collection order, so the files that compile the most MJX programs
-# go first; the quick ones then fill in behind them instead of leaving one process running a long file alone.
-_HEAVY_FIRST = ("test_sharding.py", "test_train.py", "test_train_resume.py", "test_workspace.py", "test_brax_env.py", "test_demos.py",
-                "test_agent_loop.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
+# compiled programs). Files are handed out in collection order, two to each process at the start and then one at a
+# time as they finish, so the files that take longest go first, longest first (cold cache, 2 cores: ~500, 270, 250,
+# 240, 180, 140, 120 s); the quick ones then fill in behind them instead of leaving one process running a long
+# file alone at the end.
+_HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_agent_loop.py", "test_workspace.py",
+                "test_brax_env.py", "test_demos.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
 
 def pytest_collection_modifyitems(config, items):

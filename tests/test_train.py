@@ -1,8 +1,10 @@
 """A tiny training run end to end on CPU: its files and schedules, config errors, evaluation of a checkpoint,
-Table 1, the analysis notebook and the sweep table. Resume, budgets and demonstrations: test_train_resume.py."""
+Table 1, the analysis notebook, the sweep table and a time budget. Resume after SIGKILL and demonstrations:
+test_train_resume.py."""
 import json
 import os
 import pathlib
+import time
 
 import numpy as np
 import pytest
@@ -92,6 +94,28 @@ def test_a_shared_trainer_must_fit_the_run(trainer, tmp_path):
     with pytest.raises(ValueError, match="train configuration"):
         run.run("cpu", TINY + ["train.num_workspaces=8"], out=str(tmp_path / "c"), quiet=True, trainer=trainer)
     assert not any((tmp_path / d).exists() for d in "abc")
+
+
+def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
+    """A deadline already passed: two chunks run (the first one's time is mostly its compile, so the second is
+    the first whose time can be judged), a checkpoint is written at the stop, the final evaluation (here the run's
+    own evaluator size, so nothing new compiles) still runs and is labelled with the online steps reached, and the
+    run resumes to its end."""
+    from findjax.train import run
+
+    over = TINY + ["run.final_eval_rollouts=1", "run.checkpoint_every=0"]
+    out = tmp_path / "budget"
+    s = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, deadline=time.monotonic())
+    assert s["stopped_by_budget"] and s["chunks_done"] == 2
+    assert (out / "checkpoints" / "ckpt_0000000002.npz").exists()
+    fe = json.loads((out / "final_eval.json").read_text())
+    assert fe["online_steps"] == 800 and fe["chunks_done"] == 2 and fe["chunks_planned"] == 3
+    m = fe["members"][0]
+    assert m["mean_success"] == pytest.approx(np.mean(list(m["success"].values())))
+    s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
+    assert s2["chunks_done"] == 3 and not s2["stopped_by_budget"]
+    assert [r["chunk"] for r in records(out / "metrics.jsonl")] == [0, 1, 2]
+    assert json.loads((out / "final_eval.json").read_text())["online_steps"] == 1200
 
 
 def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):

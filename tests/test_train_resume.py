@@ -1,5 +1,5 @@
-"""Exact resume after SIGKILL, a time budget that stops resumably, and demonstrations that survive a resume, on
-the tiny training run (its own file, so that the test processes run it beside test_train.py)."""
+"""Exact resume after SIGKILL, and demonstrations that survive a resume, on the tiny training run (its own file,
+so that the two test processes run it beside test_train.py)."""
 import json
 import signal
 import subprocess
@@ -64,28 +64,6 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
     r = subprocess.run(cmd + ["--set", "run.chunks=4", "--resume"], env=subprocess_env(), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode != 0 and "differs" in r.stdout + r.stderr and "run" in r.stdout + r.stderr, r.stderr[-2000:]
-
-
-def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
-    """A deadline already passed: two chunks run (the first one's time is mostly its compile, so the second is
-    the first whose time can be judged), a checkpoint is written at the stop, the final evaluation (here the run's
-    own evaluator size, so nothing new compiles) still runs and is labelled with the online steps reached, and the
-    run resumes to its end."""
-    from findjax.train import run
-
-    over = TINY + ["run.final_eval_rollouts=1", "run.checkpoint_every=0"]
-    out = tmp_path / "budget"
-    s = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, deadline=time.monotonic())
-    assert s["stopped_by_budget"] and s["chunks_done"] == 2
-    assert (out / "checkpoints" / "ckpt_0000000002.npz").exists()
-    fe = json.loads((out / "final_eval.json").read_text())
-    assert fe["online_steps"] == 800 and fe["chunks_done"] == 2 and fe["chunks_planned"] == 3
-    m = fe["members"][0]
-    assert m["mean_success"] == pytest.approx(np.mean(list(m["success"].values())))
-    s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
-    assert s2["chunks_done"] == 3 and not s2["stopped_by_budget"]
-    assert [r["chunk"] for r in records(out / "metrics.jsonl")] == [0, 1, 2]
-    assert json.loads((out / "final_eval.json").read_text())["online_steps"] == 1200
 
 
 def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, tmp_path):
