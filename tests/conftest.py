@@ -82,10 +82,11 @@ def sim():
 
 # ----------------------------------------------------------------------------- scheduling
 # The suite runs in 2 processes (pytest-xdist, --dist loadfile: a file's tests stay in one process and share its
-# compiled programs). Files are handed out in collection order, two to each process at the start and then one at a
-# time as they finish, so the files that take longest go first, longest first (cold cache, 2 cores: ~500, 270, 250,
-# 240, 180, 140, 120 s); the quick ones then fill in behind them instead of leaving one process running a long
-# file alone at the end.
+# compiled programs). The order below (slowest first; cold cache, 2 cores: ~500, 270, 250, 240, 180, 140, 120 s)
+# is only followed with xdist's --no-loadscope-reorder: by default xdist 3.9 hands out the files by their number
+# of tests, most first, so test_train_resume.py (2 tests, the slowest file) starts last and runs alone at the end
+# (seen in two cold runs of 27 min). Adding that option to pyproject.toml's addopts is the next step; it has not
+# yet run through a whole cold suite.
 _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_agent_loop.py", "test_workspace.py",
                 "test_brax_env.py", "test_demos.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
