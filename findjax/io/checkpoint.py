@@ -412,7 +412,7 @@ def _place(v, like_leaf):
     if _is_jax_array(like_leaf) and not like_leaf.committed:
         # an uncommitted template (the default device, as `init` returns it) gives an uncommitted array: jit keys
         # its cache on committedness, so a committed copy would retrace and recompile every program it meets (a
-        # resumed CPU training run spent 97 s re-tracing its chunk, ~8 s to run)
+        # run resumed in the process that ran its first part spent 97 s on its chunk's first call, ~8 s to run)
         return v if _is_jax_array(v) and not v.committed else jax.numpy.asarray(v)
     sharding = getattr(like_leaf, "sharding", None)
     if sharding is not None and (_is_jax_array(like_leaf) or isinstance(like_leaf, jax.ShapeDtypeStruct)):
