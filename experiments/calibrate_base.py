@@ -52,7 +52,8 @@ def main(argv=None):
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "base_policy.json"))
     a = p.parse_args(argv)
     ws = Workspace()
-    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "tasks": list(NAMES)}
+    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
+           "tasks": list(NAMES)}
     runs = []  # (name, episodes, evaluate(key) -> EvalResult, imperfection for the record, repeats)
     for which in a.which.split(","):
         if which == "expert":

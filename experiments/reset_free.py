@@ -28,7 +28,8 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 
 
-def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, seed: int, max_chunks: int) -> dict:
+def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, seed: int, max_chunks: int,
+               time_budget: float = float("inf")) -> dict:
     imp = Imperfection.perfect() if which == "expert" else Imperfection()
     reset, act = make_base_policy(imp)
     init, step = make_loop(ws, W, reset, act)
@@ -66,7 +67,9 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
         done_per_ws = np.asarray(st.episodes)
         print(f"[{which}] chunk {n}: {dt:.1f} s, episodes per workspace min {done_per_ws.min()} "
               f"mean {done_per_ws.mean():.1f}", flush=True)
-        if done_per_ws.min() >= episodes or n >= max_chunks:
+        # stop when every workspace is through, or before a chunk that would pass the time budget (the run is then
+        # reported with "complete": false and each workspace's episodes so far)
+        if done_per_ws.min() >= episodes or n >= max_chunks or t_total + times[-1] > time_budget:
             break
     r = {k: np.concatenate(v) for k, v in recs.items()}
     # each workspace's first `episodes` episodes, in time order
@@ -95,8 +98,8 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
         "autonomy": stats.as_dict(), "paper_intervention_ratio": PAPER_TABLE1["intervention_ratio"],
         "in_loop_success": {NAMES[t]: {"episodes": int(per_task_n[t]), "success": None if np.isnan(rate[t])
                                        else round(float(rate[t]), 4)} for t in range(8)},
-        "in_loop_mean_success": round(float(np.nanmean(rate)), 4),
-        "episode_weighted_success": round(float(r["success"].mean()), 4),
+        "in_loop_mean_success": None if np.isnan(rate).all() else round(float(np.nanmean(rate)), 4),
+        "episode_weighted_success": round(float(r["success"].mean()), 4) if len(r["success"]) else None,
         "imperfection": imp._asdict(),
     }
     print(format_table(stats, title=f"{which}, {W} workspaces x {episodes} episodes"), flush=True)
@@ -105,18 +108,31 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--workspaces", type=int, default=1024)
+    p.add_argument("--workspaces", default="1024", help="one number, or one per --policy (comma-separated)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per workspace")
     p.add_argument("--policy", default="expert,base")
     p.add_argument("--chunk", type=int, default=1000, help="control steps per jitted call")
     p.add_argument("--max-chunks", type=int, default=100)
+    p.add_argument("--time-budget", default="inf",
+                   help="seconds of chunks per policy (comma-separated, one per --policy, or one for all): no chunk "
+                        "starts that would end past it; an incomplete run is reported as such")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "reset_free.json"))
     a = p.parse_args(argv)
     ws = Workspace()
     res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__}
-    for which in a.policy.split(","):
-        res[which] = run_policy(ws, which, a.workspaces, a.episodes, a.chunk, a.seed, a.max_chunks)
+    policies = a.policy.split(",")
+
+    def per_policy(flag, text, kind):
+        vals = [kind(v) for v in text.split(",")]
+        if len(vals) not in (1, len(policies)):
+            p.error(f"{flag}: {len(vals)} values for {len(policies)} policies")
+        return vals * len(policies) if len(vals) == 1 else vals
+
+    sizes = per_policy("--workspaces", a.workspaces, int)
+    budgets = per_policy("--time-budget", a.time_budget, float)
+    for which, W, budget in zip(policies, sizes, budgets):
+        res[which] = run_policy(ws, which, W, a.episodes, a.chunk, a.seed, a.max_chunks, budget)
         print(which, json.dumps({k: v for k, v in res[which].items() if k != "imperfection"}), flush=True)
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         with open(a.out, "w") as f:
