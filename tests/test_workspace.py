@@ -73,6 +73,28 @@ def test_mjx_matches_c_mujoco_200_steps(sim):
     assert np.linalg.norm(d.qpos[:7] - ws.home_qpos[:7]) > 0.3  # the arm really moved
 
 
+def test_init_has_c_mujocos_positions(sim):
+    """``Workspace.init`` runs the position stages without collision (see ``make_data``): every pose, Jacobian
+    ingredient, mass matrix and actuator length the observations and IK read is C MuJoCo's ``mj_forward``'s."""
+    ws = sim.ws
+    m = ws.mj_model
+    lay = _layouts("a_on_b", 1.0)
+    st = sim.init(lay)
+    d = mujoco.MjData(m)
+    for i in range(N):
+        d.qpos[:] = ws.home_qpos
+        d.qpos[9:] = np.asarray(lay[i])
+        d.ctrl[:] = ws.home_ctrl
+        mujoco.mj_forward(m, d)
+        x = jax.tree.map(lambda a: np.asarray(a[i]), st.data)
+        for name in ("xpos", "xquat", "site_xpos", "geom_xpos", "cam_xpos", "subtree_com", "cdof",
+                     "actuator_length"):
+            np.testing.assert_allclose(getattr(x, name), getattr(d, name), atol=2e-5, err_msg=name)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        np.testing.assert_allclose(x._impl.M, full, atol=2e-5, rtol=1e-4, err_msg="mass matrix")
+
+
 def test_ik_reaches_random_targets(sim):
     rng = np.random.default_rng(0)
     pos = rng.uniform([0.35, -0.25, 0.16], [0.65, 0.25, 0.4], size=(N, 3))
