@@ -85,8 +85,8 @@ def sim():
 # compiled programs). With --no-loadscope-reorder (pyproject.toml; by default xdist 3.9 hands out the files by
 # their number of tests, most first, which sent test_train_resume.py, 2 tests and the slowest file, last to run
 # alone at the end), files go out in the order below: two to each process at the start, then one at a time as they
-# finish. So the slowest go first (cold cache, 2 cores: ~500, 270, 250, 240, 180, 140, 120 s) and the quick ones
-# fill in behind them.
+# finish. So the slowest go first (cold cache, 2 cores: ~360, 260, 200, 170 s, then under 120 s each) and the
+# quick ones fill in behind them.
 _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_agent_loop.py", "test_workspace.py",
                 "test_brax_env.py", "test_demos.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
