@@ -5,7 +5,8 @@
 For each policy (``expert``: the scripted expert without imperfection; ``base``: the default imperfect base policy)
 the loop runs ``--workspaces`` persistent workspaces with the performance-aware curriculum (shared history, K = 20,
 initialised empty) in jitted chunks of ``--chunk`` control steps until every workspace has finished ``--episodes``
-episodes; each workspace's first ``--episodes`` episodes are kept (so every workspace counts the same). Reported:
+episodes (or its ``--time-budget`` runs out: the run is then written with ``"complete": false``); each
+workspace's first ``--episodes`` episodes are kept (so every workspace counts the same). Reported:
 Table-1 autonomy statistics (intervention ratio beside the paper's 6.58 %), interventions by category, the
 oracle's per-task success inside the loop with episode counts, and throughput (env-steps/s and episodes/s over the
 chunks after the first, which compiles).
@@ -119,18 +120,23 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "reset_free.json"))
     a = p.parse_args(argv)
-    ws = Workspace()
-    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__}
     policies = a.policy.split(",")
+    if not set(policies) <= {"expert", "base"}:
+        p.error(f"--policy: {a.policy!r}; the policies are expert and base")
 
-    def per_policy(flag, text, kind):
-        vals = [kind(v) for v in text.split(",")]
-        if len(vals) not in (1, len(policies)):
-            p.error(f"{flag}: {len(vals)} values for {len(policies)} policies")
+    def per_policy(flag, text, kind, low):
+        try:
+            vals = [kind(v) for v in text.split(",")]
+        except ValueError:
+            p.error(f"{flag}: {text!r} is not a number or a comma-separated list of them")
+        if len(vals) not in (1, len(policies)) or not all(v > low for v in vals):  # (NaN fails too)
+            p.error(f"{flag}: {text!r}; give one value > {low}, or one per policy ({len(policies)})")
         return vals * len(policies) if len(vals) == 1 else vals
 
-    sizes = per_policy("--workspaces", a.workspaces, int)
-    budgets = per_policy("--time-budget", a.time_budget, float)
+    sizes = per_policy("--workspaces", a.workspaces, int, 0)
+    budgets = per_policy("--time-budget", a.time_budget, float, 0)
+    ws = Workspace()
+    res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__}
     for which, W, budget in zip(policies, sizes, budgets):
         res[which] = run_policy(ws, which, W, a.episodes, a.chunk, a.seed, a.max_chunks, budget)
         print(which, json.dumps({k: v for k, v in res[which].items() if k != "imperfection"}), flush=True)

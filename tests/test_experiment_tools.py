@@ -135,3 +135,16 @@ def test_residual_probe_problem_base_expert_and_waypoints():
     assert base2_len > base_len + 5 and unfinished == 0.0, (base_len, base2_len, unfinished)
     variants = probe.parse_variants("a:actor_lr=1e-5,bc_weight=1;b")
     assert variants == [("a", {"actor_lr": 1e-5, "bc_weight": 1.0}), ("b", {})]
+
+
+def test_reset_free_arguments_are_checked_before_anything_runs(capsys):
+    import pytest
+
+    rf = _load("reset_free")
+    for argv, flag in ((["--workspaces", "4,2,1"], "--workspaces"), (["--workspaces", "four"], "--workspaces"),
+                       (["--time-budget", "0"], "--time-budget"), (["--time-budget", "nan"], "--time-budget"),
+                       (["--policy", "expert,oracle"], "--policy")):
+        with pytest.raises(SystemExit) as e:
+            rf.main(argv)
+        assert e.value.code == 2
+        assert flag in capsys.readouterr().err, argv
