@@ -113,7 +113,7 @@ def candidate_starts(
 
 
 # one jitted candidate sampler per (workspace, K, bias), shared by every env on that workspace and by callers
-# that vmap it over tasks: the MJX forward inside is traced once (task and key are traced arguments)
+# that vmap it over tasks: the MJX position stages inside are traced once (task and key are traced arguments)
 _candidate_starts_jit = jax.jit(candidate_starts, static_argnums=(0, 3, 4))
 
 

@@ -160,8 +160,8 @@ class Workspace:
         self.ee_low = np.asarray(config.ee_low, np.float32)
         self.ee_high = np.asarray(config.ee_high, np.float32)
         # Traced once per process: a program that vmaps or scans these (the loop, the evaluator, a training chunk,
-        # the recovery inside the chunk) reuses the traced jaxpr instead of tracing MJX's forward and step again,
-        # seconds of Python each on CPU. XLA inlines them, so the compiled programs are unchanged.
+        # the recovery inside the chunk) reuses the traced jaxpr instead of tracing MJX's position stages and step
+        # again, seconds of Python each on CPU. XLA inlines them, so the compiled programs are unchanged.
         self.init = jax.jit(self.init)
         self.step = jax.jit(self.step)
 
