@@ -172,10 +172,11 @@ class Workspace:
 
         Not contacts, constraints, forces or accelerations: the next ``mjx.step`` computes all of them from qpos
         and qvel before it integrates (its solver starts from ``qacc_warmstart``, zero here either way), and
-        nothing reads them before that step. Leaving out the collision and constraint stages cuts an init
-        program's XLA:CPU compile time 21 s -> 9 s (measured on 2 cores at the tests' optimisation level), and
-        the scene recovery inside every training chunk carries the same stages. The poses agree with a full
-        ``mjx.forward`` to float rounding (1e-9 m here, from a differently fused program)."""
+        nothing reads them before that step. The collision and constraint stages are most of what XLA compiles
+        for an init, and the scene recovery inside every loop and training chunk carries the same stages:
+        leaving them out took the cold test suite from 1076 s to 767 s on 2 cores (``python -m pytest``). The
+        poses agree with a full ``mjx.forward`` to float rounding (tests/test_workspace.py checks them against
+        C MuJoCo)."""
         d = mjx.make_data(self.model)
         d = d.replace(qpos=qpos.astype(d.qpos.dtype), ctrl=jnp.asarray(self.home_ctrl, d.ctrl.dtype))
         m = self.model
