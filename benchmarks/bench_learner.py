@@ -6,7 +6,9 @@ M = 2 heads drawn without replacement, only those M target heads evaluated, entr
 temperature update (tanh-Gaussian residual actor, loss on the ensemble mean, residual combined with the base action
 and clipped), Polyak targets, Adam everywhere. The flax side follows RLPD's layout: an ``nn.vmap`` ensemble over
 stacked parameters, a target module of ``num_min_qs`` members applied to a subsample of the target parameters,
-optax Adam per network. Timed for one seed and for 8 seeds under ``jax.vmap``.
+optax Adam per network. Timed for one seed and for 8 seeds under ``jax.vmap``, each side with its UTD loop as a
+``lax.scan`` unrolled 1, ... times (``--unrolls``; RLPD itself writes that loop in Python, i.e. fully unrolled, the
+same program as an unroll of UTD). Ratios: findjax over flax at the same unroll, and best over best.
 
     python benchmarks/bench_learner.py            # GPU: full sizes, writes $OUT/bench_learner.json
     python benchmarks/bench_learner.py --quick    # CPU smoke run, tiny sizes and reps
@@ -36,6 +38,8 @@ def parse():
     ap.add_argument("--reps", type=int, default=None, help="timed update calls per measurement (default 100)")
     ap.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
     ap.add_argument("--skip-flax", action="store_true")
+    ap.add_argument("--unrolls", default=None,
+                    help="comma list of UTD-scan unrolls timed on both sides (default 1,4,UTD; --quick: 1,2)")
     return ap.parse_args()
 
 
@@ -63,10 +67,16 @@ def random_batch(key):
 # ----------------------------------------------------------------------------------------------------------------
 # findjax
 # ----------------------------------------------------------------------------------------------------------------
-CFG = rl_config.LearnerConfig(action_space=SPACE, encoder="identity", obs_dim=OBS, proprio_dim=0, lang_dim=0,
-                              hidden=(H, H), critic_layer_norm=True, num_q=N, num_min_q=M, batch_size=B, utd=UTD,
-                              actor_every=UTD)
-LEARNER = redq.make_learner(CFG)
+UNROLLS = [int(u) for u in (ARGS.unrolls or ("1,2" if ARGS.quick else f"1,4,{UTD}")).split(",")]
+
+
+def learner_config(unroll):
+    return rl_config.LearnerConfig(action_space=SPACE, encoder="identity", obs_dim=OBS, proprio_dim=0, lang_dim=0,
+                                   hidden=(H, H), critic_layer_norm=True, num_q=N, num_min_q=M, batch_size=B,
+                                   utd=UTD, actor_every=UTD, scan_unroll=unroll)
+
+
+CFG = learner_config(1)
 HP = rl_config.default_hparams(CFG, critic_lr=LR, actor_lr=LR, temp_lr=LR, gamma=GAMMA, tau=TAU,
                                residual_scale=RES_SCALE, target_entropy=TARGET_ENTROPY, init_temperature=INIT_TEMP)
 
@@ -77,14 +87,15 @@ def ours_batch_fn(key):
     return replay.Transition(obs, z, jnp.zeros((B,), jnp.int32), base, act, rew, done, nobs, z, nbase)
 
 
-def ours_update(state, key, hp):
-    return LEARNER.update(state, ours_batch_fn, key, hp)
+def ours_update_fn(unroll):
+    learner = redq.make_learner(learner_config(unroll))
+    return learner, lambda state, key, hp: learner.update(state, ours_batch_fn, key, hp)
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # flax + optax, RLPD style
 # ----------------------------------------------------------------------------------------------------------------
-def build_flax():
+def build_flax(unroll=1):
     import flax.linen as nn
     import optax
 
@@ -182,7 +193,7 @@ def build_flax():
 
     def update(st, key, hp=None):
         kc, ka = jax.random.split(key)
-        st, ls = jax.lax.scan(critic_step, st, jax.random.split(kc, UTD))
+        st, ls = jax.lax.scan(critic_step, st, jax.random.split(kc, UTD), unroll=unroll)
         st, al = actor_step(st, ka)
         return st, {"critic_loss": ls.mean(), "actor_loss": al}
 
@@ -232,30 +243,42 @@ def main():
     one = lambda i: jax.random.PRNGKey(i)  # noqa: E731
     many = lambda i: jax.random.split(jax.random.PRNGKey(i), S)  # noqa: E731
 
-    ours = jax.jit(ours_update, donate_argnums=0)
-    st = jax.jit(LEARNER.init)(jax.random.PRNGKey(0), HP)
-    res["findjax_params"] = {"critic": n_params(st.params.critic), "actor": n_params(st.params.actor)}
-    bench("findjax", lambda s, k: ours(s, k, HP), st, one, 1, res)
     hps = jax.tree.map(lambda x: jnp.broadcast_to(x, (S,) + x.shape), HP)
-    ours_v = jax.jit(jax.vmap(ours_update), donate_argnums=0)
-    sts = jax.jit(jax.vmap(LEARNER.init))(jax.random.split(jax.random.PRNGKey(0), S), hps)
-    bench(f"findjax_{S}seeds", lambda s, k: ours_v(s, k, hps), sts, many, S, res)
+    for u in UNROLLS:
+        sfx = "" if u == 1 else f"_u{u}"
+        learner, ours_update = ours_update_fn(u)
+        ours = jax.jit(ours_update, donate_argnums=0)
+        st = jax.jit(learner.init)(jax.random.PRNGKey(0), HP)
+        res["findjax_params"] = {"critic": n_params(st.params.critic), "actor": n_params(st.params.actor)}
+        bench("findjax" + sfx, lambda s, k: ours(s, k, HP), st, one, 1, res)
+        ours_v = jax.jit(jax.vmap(ours_update), donate_argnums=0)
+        sts = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), S), hps)
+        bench(f"findjax_{S}seeds" + sfx, lambda s, k: ours_v(s, k, hps), sts, many, S, res)
 
     if not ARGS.skip_flax:
-        f_init, f_update = build_flax()
-        fst = jax.jit(f_init)(jax.random.PRNGKey(0))
-        res["flax_params"] = {"critic": n_params(fst["critic"]), "actor": n_params(fst["actor"])}
-        flax_j = jax.jit(f_update, donate_argnums=0)
-        bench("flax_optax", flax_j, fst, one, 1, res)
-        flax_v = jax.jit(jax.vmap(f_update), donate_argnums=0)
-        fsts = jax.jit(jax.vmap(f_init))(jax.random.split(jax.random.PRNGKey(0), S))
-        bench(f"flax_optax_{S}seeds", flax_v, fsts, many, S, res)
-        res["ratio_findjax_over_flax"] = res["findjax"]["critic_updates_per_s"] / res["flax_optax"][
-            "critic_updates_per_s"]
-        res[f"ratio_findjax_over_flax_{S}seeds"] = (res[f"findjax_{S}seeds"]["critic_updates_per_s"]
-                                                    / res[f"flax_optax_{S}seeds"]["critic_updates_per_s"])
-        print(f"ratio findjax / flax: {res['ratio_findjax_over_flax']:.3f} (1 seed), "
-              f"{res[f'ratio_findjax_over_flax_{S}seeds']:.3f} ({S} seeds)")
+        for u in UNROLLS:
+            sfx = "" if u == 1 else f"_u{u}"
+            f_init, f_update = build_flax(u)
+            fst = jax.jit(f_init)(jax.random.PRNGKey(0))
+            res["flax_params"] = {"critic": n_params(fst["critic"]), "actor": n_params(fst["actor"])}
+            flax_j = jax.jit(f_update, donate_argnums=0)
+            bench("flax_optax" + sfx, flax_j, fst, one, 1, res)
+            flax_v = jax.jit(jax.vmap(f_update), donate_argnums=0)
+            fsts = jax.jit(jax.vmap(f_init))(jax.random.split(jax.random.PRNGKey(0), S))
+            bench(f"flax_optax_{S}seeds" + sfx, flax_v, fsts, many, S, res)
+        ratios = {}
+        for seeds in ("", f"_{S}seeds"):
+            ups = lambda side, u: res[side + seeds + ("" if u == 1 else f"_u{u}")]["critic_updates_per_s"]  # noqa: E731
+            for u in UNROLLS:
+                ratios[f"unroll{u}{seeds}"] = ups("findjax", u) / ups("flax_optax", u)
+            ratios[f"best_over_best{seeds}"] = (max(ups("findjax", u) for u in UNROLLS)
+                                                / max(ups("flax_optax", u) for u in UNROLLS))
+        res["ratios_findjax_over_flax"] = ratios
+        res["ratio_findjax_over_flax"] = ratios["unroll1" if 1 in UNROLLS else "best_over_best"]
+        res[f"ratio_findjax_over_flax_{S}seeds"] = ratios[f"unroll1_{S}seeds" if 1 in UNROLLS
+                                                          else f"best_over_best_{S}seeds"]
+        for k, v in ratios.items():
+            print(f"ratio findjax / flax, {k}: {v:.3f}")
     os.makedirs(ARGS.out, exist_ok=True)
     path = os.path.join(ARGS.out, "bench_learner.json")
     with open(path, "w") as f:

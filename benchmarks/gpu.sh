@@ -43,7 +43,7 @@ for sec in "$@"; do
     playground)  # the anchor: MuJoCo Playground PandaPickCube, impl="jax"
       run 120 playground python3 .anchors/bench_playground.py ${PG_SIZES:-4096,16384} 50 ;;
     learner)
-      run 140 learner python3 benchmarks/bench_learner.py --out "$OUT" ;;
+      run ${LEARNER_LIMIT:-300} learner python3 benchmarks/bench_learner.py --out "$OUT" ${LEARNER_ARGS:-} ;;
     calibrate)   # expert and base policy success on fresh layouts
       run ${CAL_LIMIT:-280} calibrate python3 experiments/calibrate_base.py --episodes ${EPISODES:-1024} \
           --expert-episodes ${EXPERT_EPISODES:-1024} \

@@ -3,6 +3,7 @@
 All probes share one small config (identity encoder on a one-hot state, 2-D box action, one-step episodes) and one
 jitted update, so the module compiles it once.
 """
+import dataclasses
 import subprocess
 import sys
 
@@ -303,6 +304,24 @@ def test_presampled_batches_path(fx):
     assert int(new.step) == 10 and int(new.actor_step) == 2 and np.isfinite(float(m["critic_loss"]))
     with pytest.raises(ValueError, match="utd=10"):
         fx.learner.update(state, jax.tree.map(lambda x: x[:3], batches), jax.random.PRNGKey(1), hp)
+
+
+def test_scan_unroll_changes_the_program_not_the_updates(fx):
+    """LearnerConfig.scan_unroll (critic steps per scan iteration) gives the same update as the rolled scan, up to
+    float rounding; 0 is refused."""
+    hp = config.default_hparams(CFG)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    batches = jax.tree.map(lambda x: x.reshape((10, 32) + x.shape[1:]),
+                           _toy_transitions(320, jax.random.PRNGKey(13), done=0.0))
+    rolled, m1 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(2), hp)
+    unrolled_learner = redq.make_learner(dataclasses.replace(CFG, scan_unroll=3))
+    unrolled, m2 = jax.jit(unrolled_learner.update)(state, batches, jax.random.PRNGKey(2), hp)
+    assert int(unrolled.step) == 10 and int(unrolled.actor_step) == 2
+    for x, y in zip(jax.tree.leaves(rolled), jax.tree.leaves(unrolled)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m1["critic_loss"]), float(m2["critic_loss"]), rtol=1e-5)
+    with pytest.raises(ValueError, match="scan_unroll"):
+        config.LearnerConfig(scan_unroll=0)
 
 
 def test_image_encoder_learns_through_critic_only():

@@ -136,6 +136,8 @@ class LearnerConfig:
     batch_size: int = 256
     utd: int = 20                                 # critic updates per ``update`` call
     actor_every: int = 20                         # one actor + temperature update per this many critic updates
+    scan_unroll: int = 1                          # critic steps per iteration of the update's scan (lax.scan's
+                                                  # unroll): fewer loop iterations, a longer compile; same numbers
     backup_entropy: bool = True
     learn_temperature: bool = True
     use_weight_decay: bool = False                # apply Hparams.*_weight_decay (AdamW); off: plain Adam
@@ -162,6 +164,7 @@ class LearnerConfig:
         need(self.num_q >= 1 and 1 <= self.num_min_q <= self.num_q,
              f"need 1 <= num_min_q <= num_q, got num_min_q={self.num_min_q}, num_q={self.num_q}")
         need(self.batch_size > 0 and self.utd > 0 and self.actor_every > 0, "batch_size, utd, actor_every > 0")
+        need(self.scan_unroll >= 1, f"scan_unroll must be >= 1, got {self.scan_unroll}")
         need(self.utd % self.actor_every == 0, f"utd ({self.utd}) must be a multiple of actor_every "
              f"({self.actor_every})")
 

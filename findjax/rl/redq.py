@@ -325,7 +325,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
 
         def group_body(st, xs):
             k, b = xs
-            st, cm = jax.lax.scan(critic_body, st, (k[:K], b))
+            st, cm = jax.lax.scan(critic_body, st, (k[:K], b), unroll=min(cfg.scan_unroll, K))
             k_actor = k[K]
             if sampled:
                 b_actor = batches(_device_key(k_actor[0]))
