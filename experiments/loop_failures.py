@@ -5,7 +5,7 @@
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
-verdict, the length, whether a recovery followed, the scene state at its start (``z_pre``) and at its last step
+verdict, the length, whether a recovery followed and its category, the scene state at its start (``z_pre``) and at its last step
 (``z_end``), the gripper site at its start and the task of the episode before it in that workspace. Prints the
 in-loop success per task and, per task, the success split by the task that came before (the scene the loop left
 is what fresh layouts do not have). Small batches (16) on CPU; the same on a GPU at any size.
@@ -20,7 +20,7 @@ import findjax  # noqa: F401
 import jax
 import numpy as np
 
-from findjax.agent.loop import LoopParams, make_loop
+from findjax.agent.loop import CATEGORIES, LoopParams, make_loop
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
@@ -39,18 +39,20 @@ def collect(which: str, W: int, steps: int, chunk: int, seed: int) -> dict:
         def body(s, k):
             z_pre = s.z_pre
             s, ev, (z, _, _, _) = step(s, k, params)
-            return s, (ev.ended, ev.task, ev.success, ev.intervention, ev.ep_len, z_pre, z)
+            return s, (ev.ended, ev.task, ev.success, ev.intervention, ev.category, ev.ep_len, z_pre, z)
         return jax.lax.scan(body, st, jax.random.split(key, chunk))
 
     key = jax.random.PRNGKey(seed)
     st = jax.jit(lambda k: init(k, params))(jax.random.fold_in(key, 0))
-    out = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "length", "z_pre", "z_end")}
+    out = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "category", "length", "z_pre",
+                           "z_end")}
     for n in range(-(-steps // chunk)):
         t0 = time.perf_counter()
-        st, (ended, task, succ, interv, length, z_pre, z) = jax.device_get(run_chunk(st, jax.random.fold_in(key, n + 1)))
+        st, (ended, task, succ, interv, cat, length, z_pre, z) = jax.device_get(
+            run_chunk(st, jax.random.fold_in(key, n + 1)))
         ti, wi = np.nonzero(ended)
-        for name, arr in (("task", task), ("success", succ), ("intervention", interv), ("length", length),
-                          ("z_pre", z_pre), ("z_end", z)):
+        for name, arr in (("task", task), ("success", succ), ("intervention", interv), ("category", cat),
+                          ("length", length), ("z_pre", z_pre), ("z_end", z)):
             out[name].append(arr[ti, wi])
         out["workspace"].append(wi)
         out["step"].append(ti + n * chunk)
@@ -82,6 +84,13 @@ def summarize(r: dict) -> None:
     n, k = len(r["task"]), int(r["intervention"].sum())
     print(f"episodes {n}, mean of the per-task rates {np.mean(per_task):.1%}, scene recoveries after {k} "
           f"({k / max(n, 1):.2%})")
+    if "category" in r:  # files written before the category was kept lack it
+        for c, name in enumerate(CATEGORIES):
+            m = r["intervention"] & (r["category"] == c)
+            if m.any():
+                after = ", ".join(f"{NAMES[t]} {int(np.sum(m & (r['task'] == t)))}" for t in range(8)
+                                  if np.any(m & (r["task"] == t)))
+                print(f"  {name}: {int(m.sum())} ({m.sum() / max(n, 1):.2%}); after {after}")
 
 
 def _tilt_deg(q):
