@@ -36,8 +36,7 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
     T = TIME_LIMIT[task]
 
     def act(st, z):
-        w, h, tol, k, still = S.PLANS[task](cfg, z, st)
-        return S.follow(cfg, st, w, h, tol, k, z, still)
+        return S.follow(cfg, st, S.PLANS[task](cfg, z, st), z)
 
     def run(key):
         lay = jax.vmap(lambda k: sample_layout(k, TASK_LAYOUTS[task]))(jax.random.split(key, n))

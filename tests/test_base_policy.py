@@ -21,12 +21,19 @@ def _z_for(task):
     return z
 
 
+def _plan(wps, hold, tol, n, still=None, slow=None):
+    """A hand-made ``S.Plan`` (nothing still or slow unless given)."""
+    none = np.zeros(S.K, bool)
+    return S.Plan(*(jax.numpy.asarray(x) for x in (wps, hold, tol, np.int32(n), none if still is None else still,
+                                                   none if slow is None else slow)))
+
+
 def test_release_early_drops_from_above_the_place_and_never_regrips():
     cfg = S.ExpertConfig()
     for task in (0, 1, 2, 3):  # pick and place: ... lower (closed), loosen (RELAX), open, retreat
         z = _z_for(task)
         st = S.expert_reset(task, z)._replace(obj=np.int32(0), place_xy=np.asarray([0.38, 0.0], np.float32))
-        wps, hold, tol, n, _ = (np.asarray(x) for x in S.PLANS[task](cfg, z, st))
+        wps, hold, tol, n, _, _ = (np.asarray(x) for x in S.PLANS[task](cfg, z, st))
         out = np.asarray(release_early(wps, n, 0.05))
         g = wps[:, 7]
         lower = int(np.nonzero(g == S.CLOSED)[0].max())
@@ -55,8 +62,8 @@ def test_last_waypoint_waits_for_the_scene_to_rest():
     wps[:, :3] = z[L.EE_POS]  # every waypoint reached where the hand is
     hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.01, np.float32), 3
     st = S.expert_reset(7, z)._replace(idx=np.int32(n - 1))
-    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
-    follow = jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])
+    plan = _plan(wps, hold, tol, n)
+    follow = jax.jit(lambda st, z: S.follow(cfg, st, plan, z)[1])
 
     def steps_to_done(z, limit=100):
         s = st
@@ -90,8 +97,8 @@ def test_waypoint_counts_as_reached_against_the_executed_command():
     wps = np.zeros((S.K, 8), np.float32)
     wps[:, :3] = z[L.EE_POS] + np.asarray([0.012, 0.0, 0.0], np.float32)  # proposed 12 mm beside the hand
     hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.004, np.float32), 3
-    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
-    follow = jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])
+    plan = _plan(wps, hold, tol, n)
+    follow = jax.jit(lambda st, z: S.follow(cfg, st, plan, z)[1])
     st = S.expert_reset(0, z)
     assert int(follow(st, z).idx) == 0  # the arm is not at the proposal
     proposed = np.concatenate([wps[0, :3], [1, 0, 0, 0, 0]]).astype(np.float32)
@@ -118,8 +125,7 @@ def test_still_waypoint_is_not_reached_while_the_hand_is_moving():
     hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.004, np.float32), 3
     still = np.zeros(S.K, bool)
     still[0] = True
-    plan = tuple(jax.numpy.asarray(x) for x in (wps, hold, tol))
-    follow = jax.jit(lambda st, z, still: S.follow(cfg, st, *plan, n, z, still)[1])
+    follow = jax.jit(lambda st, z, still: S.follow(cfg, st, _plan(wps, hold, tol, n, still), z)[1])
     st = S.expert_reset(7, z)
     coming = st._replace(ee_prev=st.ee_prev - np.asarray([0.003, 0.0, 0.0], np.float32))  # 3 mm in the last step
     assert int(follow(coming, z, still).idx) == 0, "passed at 3 mm per step: not reached"
@@ -127,10 +133,44 @@ def test_still_waypoint_is_not_reached_while_the_hand_is_moving():
     s = follow(coming, z, still)  # the hand stayed put for one step: now at rest
     np.testing.assert_allclose(s.ee_prev, z[L.EE_POS])
     assert int(follow(s, z, still).idx) == 1
-    # without a still mask (the four-argument plans of callers that have none) nothing waits
-    assert int(jax.jit(lambda st, z: S.follow(cfg, st, *plan, n, z)[1])(coming, z).idx) == 1
-    unhang = np.asarray(S.PLANS[7](cfg, z, S.expert_reset(7, z))[4])
+    unhang = np.asarray(S.PLANS[7](cfg, z, S.expert_reset(7, z)).still)
     assert unhang[:3].tolist() == [False, True, True]
+
+
+def test_slow_waypoint_is_commanded_at_slow_speed_and_reached_against_itself():
+    """A ``slow`` waypoint's command is the gripper site moved ``slow_speed`` towards it (a far one at full speed
+    otherwise); it is reached against the waypoint, not the command. Every pick and place lifts slowly first, to a
+    height fixed from the cube's start height, then lifts at speed."""
+    cfg = S.ExpertConfig()
+    z = _z_for(1)
+    ee = z[L.EE_POS].copy()
+    wps = np.zeros((S.K, 8), np.float32)
+    wps[:, :3] = ee + np.asarray([0.0, 0.0, 0.1], np.float32)  # 10 cm above the hand
+    hold, tol, n = np.zeros(S.K, np.int32), np.full(S.K, 0.004, np.float32), 3
+    slow = np.zeros(S.K, bool)
+    slow[0] = True
+    st = S.expert_reset(1, z)
+    a, s = S.follow(cfg, st, _plan(wps, hold, tol, n, slow=slow), z)
+    np.testing.assert_allclose(np.asarray(a[:3]), ee + [0, 0, cfg.slow_speed], atol=1e-6)
+    assert int(s.idx) == 0
+    a, _ = S.follow(cfg, st, _plan(wps, hold, tol, n), z)
+    np.testing.assert_allclose(np.asarray(a[:3]), wps[0, :3], atol=1e-6)  # unmarked: the waypoint itself
+    near = z.copy()
+    near[L.EE_POS] = wps[0, :3] - [0, 0, 0.002]  # within tolerance of the waypoint
+    a, s = S.follow(cfg, st, _plan(wps, hold, tol, n, slow=slow), near)
+    np.testing.assert_allclose(np.asarray(a[:3]), wps[0, :3], atol=1e-6)  # a step shorter than slow_speed
+    assert int(s.idx) == 1
+    # the pick-and-place plans: waypoint 3 (after closing) is slow, extract_dz above the start height
+    for task in (0, 1, 2, 3):
+        zt = _z_for(task)
+        p = S.PLANS[task](cfg, zt, S.expert_reset(task, zt))
+        assert np.asarray(p.slow).tolist() == [k == 3 for k in range(S.K)]
+        held = zt.copy()
+        for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
+            held[sl.start + 2] += 0.03  # the cube rising with the hand: the slow lift's height stays put
+        st_t = S.expert_reset(task, zt)
+        assert float(np.asarray(S.PLANS[task](cfg, held, st_t).wps)[3, 2]) == pytest.approx(
+            float(st_t.obj_z0) + cfg.extract_dz, abs=1e-6)
 
 
 def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
@@ -139,7 +179,7 @@ def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
     cfg = S.ExpertConfig()
     z = _z_for(1)
     st = S.expert_reset(1, z)
-    lift = lambda z: float(np.asarray(S.PLANS[1](cfg, z, st)[0])[3, 2])  # noqa: E731  waypoint 3: the lift
+    lift = lambda z: float(np.asarray(S.PLANS[1](cfg, z, st).wps)[4, 2])  # noqa: E731  waypoint 4: the lift
     assert lift(z) == pytest.approx(cfg.carry_z)
     held = z.copy()
     for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
@@ -149,7 +189,7 @@ def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():
     high = z.copy()
     for sl in (L.CUBE_A_POS, L.CUBE_B_POS):
         high[sl.start + 2] = 0.165
-    assert float(np.asarray(S.PLANS[1](cfg, high, S.expert_reset(1, high))[0])[3, 2]) == pytest.approx(0.225)
+    assert float(np.asarray(S.PLANS[1](cfg, high, S.expert_reset(1, high)).wps)[4, 2]) == pytest.approx(0.225)
 
 
 def _yaw_quat(deg):
@@ -186,19 +226,19 @@ def test_stack_lets_go_over_the_cube_centre_frozen_at_the_last_held_step():
     cfg = S.ExpertConfig()
     z = _z_for(2)
     st = S.expert_reset(2, z)._replace(obj=np.int32(0))
-    wps, hold, tol, n, _ = S.PLANS[2](cfg, z, st)
-    g = np.asarray(wps)[:, 7]
+    plan = S.PLANS[2](cfg, z, st)
+    g = np.asarray(plan.wps)[:, 7]
     relax = int(np.argmax(g == S.RELAX))
     held = z.copy()
     held[L.CUBE_A_POS] = (0.41, 0.02, 0.08)
-    _, st_h = S.follow(cfg, st._replace(idx=np.int32(relax)), wps, hold, tol, n, held)
+    _, st_h = S.follow(cfg, st._replace(idx=np.int32(relax)), plan, held)
     np.testing.assert_allclose(np.asarray(st_h.grip_xy), (0.41, 0.02), atol=1e-6)
     pushed = held.copy()
     pushed[L.CUBE_A_POS] = (0.44, 0.03, 0.08)  # a finger pushed it 3 cm while opening
     st_o = st_h._replace(idx=np.int32(relax + 1))
-    _, st_o2 = S.follow(cfg, st_o, wps, hold, tol, n, pushed)
+    _, st_o2 = S.follow(cfg, st_o, plan, pushed)
     np.testing.assert_allclose(np.asarray(st_o2.grip_xy), (0.41, 0.02), atol=1e-6)
-    w_open = np.asarray(S.PLANS[2](cfg, pushed, st_o2)[0])
+    w_open = np.asarray(S.PLANS[2](cfg, pushed, st_o2).wps)
     for k in (relax + 1, relax + 2):  # open, retreat
         np.testing.assert_allclose(w_open[k, :2], (0.41, 0.02), atol=1e-6)
 

@@ -102,10 +102,10 @@ def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S
 
     def act(st: BaseState, z, key):
         ex = st.expert
-        wps, hold, tol, n, still = S.plan(cfg, ex, z)
-        wps = wps.at[:, :3].add(st.offset)
-        wps = jnp.where(st.early, release_early(wps, n, imp.early_dz), wps)
-        action, ex = S.follow(cfg, ex, wps, hold, tol, n, z, still)
+        p = S.plan(cfg, ex, z)
+        wps = p.wps.at[:, :3].add(st.offset)
+        wps = jnp.where(st.early, release_early(wps, p.n, imp.early_dz), wps)
+        action, ex = S.follow(cfg, ex, p._replace(wps=wps), z)
         noise = imp.noise_m * jax.random.normal(key, (3,))
         action = action.at[:3].add(noise)
         return action, st._replace(expert=ex)

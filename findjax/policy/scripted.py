@@ -2,8 +2,8 @@
 
 ``plan(task, obj, place_xy, z)`` gives, for the scene z *now*, a fixed-length list of ``K`` waypoints
 (8-D actions: position, hand quaternion, gripper), a minimum hold per waypoint (control steps), a position
-tolerance per waypoint, the number of valid waypoints and which waypoints must be reached with the hand at
-rest; one ``lax.switch`` on the task picks the plan. Waypoints are recomputed every step from the current z, so an
+tolerance per waypoint, the number of valid waypoints, which waypoints must be reached with the hand at
+rest and which are approached slowly; one ``lax.switch`` on the task picks the plan. Waypoints are recomputed every step from the current z, so an
 approach follows an object that moved; the object (which cube) and the free table spot for a put-down are fixed at
 the episode's start.
 
@@ -42,6 +42,7 @@ BRANCH_A = (0.63, -0.02, 0.22)  # branch axis (world): post end ...
 BRANCH_B = (0.53, -0.02, 0.25)  # ... tip end
 HANDLE_LOCAL = (0.0, 0.046, 0.0025)  # mug handle loop centre in the mug frame
 MUG_GRASP_DZ = 0.015  # gripper site above the mug centre when grasping
+HANG_TURN_Z = 0.17  # site height the taken mug is lifted to before it turns: its bottom 1 cm above a stack of two cubes
 # the handle loop's opening (inner rectangle) centre in the mug frame: inner y 0.030..0.056, z -0.024..0.029
 LOOP_LOCAL = (0.0, 0.043, 0.0025)
 LOOP_TIP_X, LOOP_TIP_Z = 0.535, 0.2575  # loop centre passing the upturned tip: 11 mm clear of its top and the branch's underside
@@ -59,6 +60,10 @@ UNHANG_MAX_TURN = 0.26  # rad (15 deg): the grasp follows the mug's start orient
 UNHANG_CLEAR_Z = 0.33  # gripper-site height over the approach point before coming down to it (the post ends at 0.32)
 SERVO_TRUST = 0.02  # metres
 STACK_DZ = 0.057  # gripper site above the lower cube's centre at release (resting cube centres: 0.050)
+# a finger pad (box 18 x 16 mm) of the open hand: its centre PAD_REACH from the hand's axis, half its width
+PAD_REACH, PAD_HALF = 0.048, 0.009
+CUBE_RADIUS, MUG_RADIUS = 0.0354, 0.0424  # half-diagonals of the 5 cm cube and the 6 cm mug body (mjcf)
+GRASP_CLEAR = 0.01  # a cube grasp turns to its other faces where a pad would come down closer than this
 PLACE_SPOTS = ((0.38, 0.0), (0.46, 0.06), (0.38, 0.1), (0.5, -0.04), (0.44, -0.06))
 
 
@@ -77,6 +82,13 @@ class ExpertConfig(NamedTuple):
     # momentum: in the loop the unhang's approach and grasp were passed at 6-9 mm per step, and the open fingers
     # ran into the hanging mug or closed 1 cm off its centre (experiments/RESULTS.md)
     still_speed: float = 0.001
+    # a waypoint marked ``slow`` is commanded at most this far from the gripper site per control step (0.25 m/s;
+    # the arm's own limit is ``SimConfig.max_ee_step``, 15 mm). The first lift after a grasp is slow, up to
+    # ``extract_dz`` above the object's start height: lifted at full speed the hand drifted ~1 cm sideways
+    # (towards the robot) in the first few steps, and a cube taken from the bowl caught on its rim (the wall's
+    # top is 32 mm up) and turned in the grasp (experiments/RESULTS.md)
+    slow_speed: float = 0.005
+    extract_dz: float = 0.045
 
 
 class ExpertState(NamedTuple):
@@ -100,9 +112,11 @@ class ExpertState(NamedTuple):
     # that pushed the cube while opening moved the target with it, and the hand walked 2.5-9 cm sideways and
     # dragged the upper cube off (experiments/RESULTS.md)
     grip_xy: jax.Array
-    # the hand's yaw for grasping the chosen cube, from the cube's yaw at the episode's start (modulo 90 deg): a
-    # stack turns the hand from it (``stack_place_quat``)
+    # the hand's yaw for grasping the chosen cube, from the cube's yaw at the episode's start (modulo 90 deg, turned
+    # by 90 deg where ``grasp_turn``): a stack turns the hand from it (``stack_place_quat``)
     grasp_yaw: jax.Array
+    # bool: the chosen cube is grasped by its other pair of faces (``grasp_turn``), fixed at the episode's start
+    grasp_turn: jax.Array
     # [3] the gripper site at the last step (``follow`` writes it): the hand's speed for ``still`` waypoints
     ee_prev: jax.Array
 
@@ -129,9 +143,43 @@ def _wrap90(angle):
     return jnp.mod(angle + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
 
 
-def cube_grasp_quat(cube_quat):
-    """Top-down hand orientation whose fingers meet two faces of a cube (its yaw modulo 90 deg)."""
-    return rot.mul(rot.yaw(_wrap90(_yaw(cube_quat))), jnp.asarray(DOWN_QUAT, cube_quat.dtype))
+def cube_grasp_quat(cube_quat, turn=0):
+    """Top-down hand orientation whose fingers meet two faces of a cube: the hand's yaw is the cube's yaw modulo
+    90 deg, turned by 90 deg where ``turn`` (``grasp_turn``: the other pair of faces)."""
+    return rot.mul(rot.yaw(_turned(_wrap90(_yaw(cube_quat)), turn)), jnp.asarray(DOWN_QUAT, cube_quat.dtype))
+
+
+def _turned(yaw90, turn):
+    """A grasp yaw in [-45, 45) deg turned by 90 deg where ``turn``, kept within +-90 deg (the hand is symmetric
+    under a half turn; the wrist's joint limits leave no room for 135 deg)."""
+    return jnp.where(turn, yaw90 - jnp.sign(yaw90 + 1e-9) * (jnp.pi / 2), yaw90)
+
+
+def _pad_clearance(pos, yaw, obstacles, radii, valid):
+    """Smallest gap (m) between an open finger pad (``PAD_REACH`` from the hand's axis along the closing
+    direction of a hand at ``yaw``) and an obstacle (centre xy, radius) around a grasp at ``pos``."""
+    close = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)])
+    pads = pos[:2][None] + jnp.asarray([[1.0], [-1.0]], pos.dtype) * PAD_REACH * close[None]
+    gap = jnp.linalg.norm(pads[:, None] - obstacles[None], axis=-1) - radii[None] - PAD_HALF
+    return jnp.min(jnp.where(valid[None], gap, jnp.inf))
+
+
+def grasp_turn(z, obj):
+    """Whether the chosen cube is grasped by its other pair of faces (the hand turned 90 deg from its yaw modulo 90
+    deg): where a finger pad coming down beside it would land within ``GRASP_CLEAR`` of the other cube or the
+    mug and the other pair has more room. Fixed at the episode's start (``ExpertState.grasp_turn``). In the loop
+    the open fingers knocked a mug standing 6-7 cm beside the cube over (experiments/RESULTS.md); fresh layouts
+    keep objects 8.5-10 cm apart."""
+    pos, quat, other = _cube(z, obj)
+    mug = z[L.MUG_POS]
+    obstacles = jnp.stack([other[:2], mug[:2]])
+    radii = jnp.asarray([CUBE_RADIUS, MUG_RADIUS], z.dtype)
+    # only what stands where the pads come down: not a cube under or on this one, not a mug hanging on the tree
+    valid = jnp.stack([jnp.abs(other[2] - pos[2]) < 0.04, mug[2] < pos[2] + 0.08])
+    yaw90 = _wrap90(_yaw(quat))
+    c0 = _pad_clearance(pos, yaw90, obstacles, radii, valid)
+    c1 = _pad_clearance(pos, _turned(yaw90, True), obstacles, radii, valid)
+    return (c0 < GRASP_CLEAR) & (c1 > c0)
 
 
 def stack_place_quat(grasp_yaw, held_quat, lower_quat):
@@ -149,15 +197,25 @@ def _wp(pos, quat, g):
     return jnp.concatenate([pos, quat, jnp.asarray([g], pos.dtype)])
 
 
-def _pad(wps, hold, tol, still=()):
-    """(waypoints [K, 8], hold [K], tol [K], n, still [K]): the plan padded to ``K`` with its last waypoint;
-    ``still`` lists the waypoints that count as reached only with the hand at rest (``follow``)."""
+class Plan(NamedTuple):
+    """One workspace's plan for the scene as it is now, padded to ``K`` waypoints with its last one."""
+
+    wps: jax.Array  # [K, 8] waypoints (actions)
+    hold: jax.Array  # [K] int32 minimum steps on each
+    tol: jax.Array  # [K] float32 position tolerance (m)
+    n: jax.Array  # int32 valid waypoints
+    still: jax.Array  # [K] bool: reached only with the hand at rest (``ExpertConfig.still_speed``)
+    slow: jax.Array  # [K] bool: approached at ``ExpertConfig.slow_speed``
+
+
+def _pad(wps, hold, tol, still=(), slow=()):
+    """The ``Plan`` of these waypoints; ``still`` and ``slow`` list waypoint indices (``follow``)."""
     n = len(wps)
     w = jnp.stack(wps + [wps[-1]] * (K - n))
     h = jnp.asarray(hold + [0] * (K - n), jnp.int32)
     t = jnp.asarray(tol + [1.0] * (K - n), jnp.float32)
-    s = jnp.asarray([i in still for i in range(K)], bool)
-    return w, h, t, jnp.int32(n), s
+    flags = lambda idx: jnp.asarray([i in idx for i in range(K)], bool)  # noqa: E731
+    return Plan(w, h, t, jnp.int32(n), flags(still), flags(slow))
 
 
 def held_offset(z, held_pos):
@@ -172,9 +230,9 @@ def held_offset(z, held_pos):
 
 def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None,
                     release_xy=None):
-    """Approach above, descend, close, lift, carry, lower, open, retreat. ``place_pos`` is where the object's
-    centre goes; the lift after the grasp goes to ``carry_z`` or 6 cm above ``lift_from`` (the cube's height at
-    the episode's start), whichever is higher. With ``offset`` (``held_offset``, measured from the object at
+    """Approach above, descend, close, lift (slowly, then at speed), carry, lower, open, retreat. ``place_pos`` is
+    where the object's centre goes; the lift after the grasp goes slowly to ``extract_dz`` above ``lift_from`` (the
+    cube's height at the episode's start), then to ``carry_z`` or 6 cm above ``lift_from``, whichever is higher. With ``offset`` (``held_offset``, measured from the object at
     ``grasp_pos``) the waypoints that carry the object add it, and the opening and the retreat centre the hand
     over ``release_xy``, the object's centre frozen at the last held step (``ExpertState.grip_xy``): a target
     that follows the offset or the object while the fingers open and slide walks the hand sideways, and a finger
@@ -188,6 +246,7 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat
         _wp(above, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, CLOSED),
+        _wp(up(grasp_pos, lift_from + cfg.extract_dz), grasp_quat, CLOSED),
         _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, lift_from + 0.06)), grasp_quat, CLOSED),
         _wp(up(site, jnp.maximum(cfg.carry_z, place_pos[2] + 0.06)), place_quat, CLOSED),
         # a guarded, slowing descent (3 cm and 1.2 cm above, each reached within 4 mm): lowered in one move at
@@ -199,15 +258,16 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat
         _wp(let_go, place_quat, OPEN),
         _wp(up(let_go, place_pos[2] + 0.1), place_quat, OPEN),
     ]
-    hold = [0, 3, cfg.grip_steps, 0, 0, 2, 2, 3, cfg.relax_steps, cfg.grip_steps, 0]
-    tol = [0.01, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.005, 1.0, 1.0, 0.02]
-    # at rest: above the cube before descending, at the grasp before closing, at the place before loosening
-    return wps, hold, tol, (0, 1, 7)
+    hold = [0, 3, cfg.grip_steps, 0, 0, 0, 2, 2, 3, cfg.relax_steps, cfg.grip_steps, 0]
+    tol = [0.01, 0.004, 1.0, 0.008, 0.02, 0.015, 0.004, 0.004, 0.005, 1.0, 1.0, 0.02]
+    # at rest: above the cube before descending, at the grasp before closing, at the place before loosening;
+    # slow: the first lift
+    return wps, hold, tol, (0, 1, 8), (3,)
 
 
 def _plan_into_bowl(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
-    q = cube_grasp_quat(quat)
+    q = cube_grasp_quat(quat, st.grasp_turn)
     bowl = jnp.asarray(BOWL, z.dtype)
     # two cubes fit side by side along world x (findjax.sim.layouts.BOWL_SLOT): a first cube goes to the -x slot,
     # a second one 2 * BOWL_SLOT along x from the other cube (at most BOWL_MAX_X off centre); aimed at the centre, a
@@ -222,14 +282,14 @@ def _plan_into_bowl(cfg, z, st):
 
 def _plan_out_of_bowl(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
-    q = cube_grasp_quat(quat)
+    q = cube_grasp_quat(quat, st.grasp_turn)
     place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
     return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
 
 
 def _plan_stack(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
-    q = cube_grasp_quat(quat)
+    q = cube_grasp_quat(quat, st.grasp_turn)
     other_q = jnp.where(st.obj == 0, z[L.CUBE_B_QUAT], z[L.CUBE_A_QUAT])
     # the site 7 mm above the held cube's resting height on the other cube (centres 50 mm apart; the cube hangs
     # 0-5 mm below the site in the grasp), over the lower cube's centre with the measured horizontal grasp offset:
@@ -242,7 +302,7 @@ def _plan_stack(cfg, z, st):
 
 def _plan_unstack(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
-    q = cube_grasp_quat(quat)
+    q = cube_grasp_quat(quat, st.grasp_turn)
     place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
     return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
 
@@ -340,6 +400,9 @@ def _plan_hang(cfg, z, st):
         _wp(grasp.at[2].add(0.05), q_grasp, OPEN),
         _wp(grasp, q_grasp, OPEN),
         _wp(grasp, q_grasp, CLOSED),
+        # straight up before turning to the hang orientation: turned low, the handle swept a cube standing
+        # beside the mug off the table (experiments/RESULTS.md)
+        _wp(grasp.at[2].set(HANG_TURN_Z), q_grasp, CLOSED),
         _wp(grasp.at[2].set(0.3), q_hang, CLOSED),
         _wp(sv(l_high), q_hang, CLOSED),
         _wp(sv(l_pre), q_hang, CLOSED),
@@ -349,8 +412,13 @@ def _plan_hang(cfg, z, st):
         _wp(z[L.EE_POS], q_hang, OPEN),
         _wp(site_rest.at[2].add(0.12), q_hang, OPEN),
     ]
-    hold = [cfg.settle_steps, 2, 3, cfg.grip_steps, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
-    tol = [0.004, 0.004, 0.004, 1.0, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
+    hold = [cfg.settle_steps, 2, 3, cfg.grip_steps, 0, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
+    tol = [0.004, 0.004, 0.004, 1.0, 0.01, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
+    # In the loop a hand that passed the point 5 cm above the grasp at 5 mm per step went on sideways while
+    # descending and put a finger on the rim (the mug tipped over). Marking that waypoint ``still`` stopped it but
+    # took fresh-layout hangs from 97 % to 78 % on CPU (the fingers then stayed on the rim, 1 cm up, until the
+    # waypoint timed out; not understood), ``slow`` to 91 % (32 episodes each): neither is used
+    # (experiments/RESULTS.md)
     return _pad(wps, hold, tol)
 
 
@@ -417,10 +485,10 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
          _plan_unhang)
 
 
-def plan(cfg: ExpertConfig, st: ExpertState, z):
-    """(waypoints [K, 8], hold [K], tol [K], n, still [K]) for one workspace: the plan of ``st.task`` for the
-    scene ``z`` as it is now, with what was fixed at the episode's start read from ``st`` (the cube, the put-down
-    spot, the mug's start orientation, the cube's start height)."""
+def plan(cfg: ExpertConfig, st: ExpertState, z) -> Plan:
+    """The ``Plan`` of ``st.task`` for one workspace and the scene ``z`` as it is now, with what was fixed at the
+    episode's start read from ``st`` (the cube, the put-down spot, the mug's start orientation, the cube's start
+    height)."""
     branches = [lambda z, st, f=f: f(cfg, z, st) for f in PLANS]
     return jax.lax.switch(jnp.clip(st.task, 0, len(PLANS) - 1), branches, z, st)
 
@@ -453,18 +521,20 @@ def choose_place(task, z, obj):
 
 def expert_reset(task, z) -> ExpertState:
     obj = choose_object(task, z)
+    turn = (jnp.asarray(task) <= 3) & grasp_turn(z, obj)
     return ExpertState(
         task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(task, z, obj), idx=jnp.int32(0),
         t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
         rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
         obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
         grip_xy=jnp.where(obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(jnp.float32),
-        grasp_yaw=_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))).astype(jnp.float32),
+        grasp_yaw=_turned(_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))), turn).astype(jnp.float32),
+        grasp_turn=turn,
         ee_prev=z[L.EE_POS].astype(jnp.float32),
     )
 
 
-def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z, still=None):
+def follow(cfg: ExpertConfig, st: ExpertState, p: Plan, z):
     """Hold the current waypoint of a plan until reached (and held), then move on: (action [8], next state).
 
     The last waypoint is left (``done``) only after every object has been at rest for ``final_steps`` consecutive
@@ -481,9 +551,12 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z, still=None)
     While the commanded grip is closed or loosened (the hand holds the chosen cube) the cube's centre is recorded
     in ``st.grip_xy``; it stays frozen once the hand opens (a stack lets go over it).
 
-    A waypoint marked in ``still`` (``[K]`` bool, the plan's last entry; None: none) counts as reached only while
-    the site moved less than ``cfg.still_speed`` since the last step: passed at speed, the next segment starts
-    with the arm's momentum in the old direction."""
+    A waypoint marked in ``p.still`` counts as reached only while the site moved less than ``cfg.still_speed``
+    since the last step: passed at speed, the next segment starts with the arm's momentum in the old direction.
+
+    A waypoint marked in ``p.slow`` is approached at ``cfg.slow_speed``: the action's position is the gripper site
+    moved at most that far towards the waypoint (reaching is still judged against the waypoint itself)."""
+    wps, hold, tol, n, still = p.wps, p.hold, p.tol, p.n, p.still
     i = jnp.minimum(st.idx, K - 1)
     action = wps[i]
     ee = z[L.EE_POS]
@@ -491,13 +564,16 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z, still=None)
     t_wp = st.t_wp + 1
     at_rest = (z[L.A_AT_REST] > 0.5) & (z[L.B_AT_REST] > 0.5) & (z[L.MUG_AT_REST] > 0.5)
     rest_t = jnp.where(at_rest, st.rest_t + 1, 0)
-    slow = jnp.linalg.norm(ee - st.ee_prev.astype(ee.dtype)) < cfg.still_speed
-    calm = True if still is None else (slow | ~still[i])
+    resting = jnp.linalg.norm(ee - st.ee_prev.astype(ee.dtype)) < cfg.still_speed
+    calm = resting | ~still[i]
     reached = (err < tol[i]) & calm & ((rest_t >= cfg.final_steps) | (st.idx < n - 1))
     advance = (t_wp >= hold[i]) & (reached | (t_wp >= cfg.max_wp_steps))
     idx = jnp.where(advance, jnp.minimum(st.idx + 1, n), st.idx)
     cube_xy = jnp.where(st.obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(st.grip_xy.dtype)
     grip_xy = jnp.where(action[7] >= 0.5, cube_xy, st.grip_xy)
+    to_wp = action[:3] + st.shift - ee
+    step = to_wp * jnp.minimum(1.0, cfg.slow_speed / jnp.maximum(jnp.linalg.norm(to_wp), 1e-9))
+    action = jnp.where(p.slow[i], action.at[:3].set(ee + step - st.shift), action)
     nxt = st._replace(idx=idx, t_wp=jnp.where(advance, 0, t_wp), t=st.t + 1, done=st.done | (idx >= n), rest_t=rest_t,
                       grip_xy=grip_xy, ee_prev=ee.astype(st.ee_prev.dtype))
     return action, nxt
@@ -505,5 +581,4 @@ def follow(cfg: ExpertConfig, st: ExpertState, wps, hold, tol, n, z, still=None)
 
 def expert_step(cfg: ExpertConfig, st: ExpertState, z):
     """(action [8], next state). The action holds the current waypoint; ``done`` after the last one."""
-    wps, hold, tol, n, still = plan(cfg, st, z)
-    return follow(cfg, st, wps, hold, tol, n, z, still)
+    return follow(cfg, st, plan(cfg, st, z), z)
