@@ -62,14 +62,16 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
 
 
 UNHANG_OPEN_WP = 11  # unhang's open waypoint: the mug has been set down
+PICK_OPEN_WP = 10  # a pick and place's first open command after the grasp (scripted._pick_and_place; 9 before 1cc4725)
 
 
 def explain(path: str, task: int | None = None) -> None:
     """One line per feasible episode the oracle failed: its length, the waypoint it ended on, whether the physics
     froze (the workspace's ``unstable`` guard holds the state: a step where nothing in z moved, arm included,
     before the end), how far any cube ended from the table's centre (the larger of |x - 0.45| and |y|), and the
-    hand's largest sideways travel from where it stood when the first open command after the grasp (waypoint 9
-    of a pick and place) began. For unhang (the file's task, or ``task`` for files without one) also where the mug
+    hand's largest sideways travel from where it stood when the first open command after the grasp
+    (``PICK_OPEN_WP`` of a pick and place) began; for a cube task also how many picked cubes turned in the grasp
+    (``lift_tilt``). For unhang (the file's task, or ``task`` for files without one) also where the mug
     was set down (its nearest put-down spot), how far it ended from the nearer cube and its final tilt, and at
     the end a tally of successes per put-down spot over the feasible episodes that set the mug down."""
     d = np.load(path)
@@ -79,11 +81,16 @@ def explain(path: str, task: int | None = None) -> None:
     spots = np.asarray(S.PLACE_SPOTS)
     bad = np.flatnonzero(d["feasible"] & ~d["success"])
     print(f"{path}: {len(bad)} failed of {int(d['feasible'].sum())} feasible")
+    if task is not None and task <= 3:
+        lifted, tilted = lift_tilt(z, d["z0"])
+        f = d["feasible"]
+        print(f"  the picked cube tilted > 15 deg when 6 cm above its start: {int(np.sum(tilted & f))} of "
+              f"{int(np.sum(lifted & f))} lifted")
     for e in bad:
         n = int(d["steps"][e])
         still = np.all(np.abs(np.diff(z[:n, e, :L.EE_POS.stop], axis=0)) < 1e-9, axis=1)
         ee = z[:, e, L.EE_POS]
-        rel = np.flatnonzero(idx[:n, e] >= 9)
+        rel = np.flatnonzero(idx[:n, e] >= PICK_OPEN_WP)
         side = np.linalg.norm(ee[rel[0]:n, :2] - ee[rel[0], :2], axis=-1).max() if len(rel) else float("nan")
         cubes = np.stack([d["z1"][e, L.CUBE_A_POS], d["z1"][e, L.CUBE_B_POS]])
         far = np.abs(cubes[:, :2] - np.asarray([0.45, 0.0])).max()
@@ -119,6 +126,27 @@ def _spot(spots, xy):
     return "none" if xy is None else str(tuple(float(v) for v in spots[np.argmin(np.linalg.norm(spots - xy, axis=-1))]))
 
 
+def _tilt_deg(q):
+    """[...] degrees between a cube's nearest-to-vertical axis and the vertical."""
+    w, x, y, zq = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    col = np.stack([2 * (x * zq - y * w), 2 * (y * zq + x * w), 1 - 2 * (x * x + y * y)])  # third row of R
+    return np.degrees(np.arccos(np.clip(np.max(np.abs(col), 0), -1.0, 1.0)))
+
+
+def lift_tilt(z, z0, height=0.06, limit=15.0):
+    """Per episode ([n] bool each): whether a cube rose ``height`` above its start, and whether it was tilted more
+    than ``limit`` deg at the first step it was that high (a grasp that caught on something turns the cube in
+    the hand). ``z``: [T, n, Z] per step, ``z0``: [n, Z] at the start."""
+    lifted, tilted = np.zeros(z.shape[1], bool), np.zeros(z.shape[1], bool)
+    for pos, quat in ((L.CUBE_A_POS, L.CUBE_A_QUAT), (L.CUBE_B_POS, L.CUBE_B_QUAT)):
+        up = z[:, :, pos][..., 2] > z0[None, :, pos][..., 2] + height  # [T, n]
+        t = np.argmax(up, 0)
+        hit = up.any(0) & ~lifted
+        tilted |= hit & (_tilt_deg(z[t, np.arange(z.shape[1]), quat]) > limit)
+        lifted |= hit
+    return lifted, tilted
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--explain", default=None, metavar="NPZ", help="describe the failures in a saved --out file")
@@ -150,6 +178,10 @@ def main(argv=None):
     cat = {k: np.concatenate([o[k] for o in outs], axis=1 if k in ("idx", "z") else 0) for k in outs[0]}
     f = cat["feasible"]
     print(f"{NAMES[task]}: {cat['success'][f].mean():.3f} over {f.sum()} feasible episodes")
+    if task <= 3:
+        lifted, tilted = lift_tilt(cat["z"], cat["z0"])
+        print(f"  the picked cube tilted > 15 deg when 6 cm above its start: {int(np.sum(tilted & f))} of "
+              f"{int(np.sum(lifted & f))} lifted")
     if a.out:
         np.savez_compressed(a.out, task=np.int32(task), **cat)
 
