@@ -139,8 +139,8 @@ def test_still_waypoint_is_not_reached_while_the_hand_is_moving():
 
 def test_slow_waypoint_is_commanded_at_slow_speed_and_reached_against_itself():
     """A ``slow`` waypoint's command is the gripper site moved ``slow_speed`` towards it (a far one at full speed
-    otherwise); it is reached against the waypoint, not the command. Every pick and place lifts slowly first, to a
-    height fixed from the cube's start height, then lifts at speed."""
+    otherwise); it is reached against the waypoint, not the command. Every pick and place lifts slowly first,
+    straight above the cube's start position, then lifts at speed."""
     cfg = S.ExpertConfig()
     z = _z_for(1)
     ee = z[L.EE_POS].copy()
@@ -170,7 +170,9 @@ def test_slow_waypoint_is_commanded_at_slow_speed_and_reached_against_itself():
             held[sl.start + 2] += 0.03  # the cube rising with the hand: the slow lift's height stays put
         st_t = S.expert_reset(task, zt)
         assert float(np.asarray(S.PLANS[task](cfg, held, st_t).wps)[3, 2]) == pytest.approx(
-            float(st_t.obj_z0) + cfg.extract_dz, abs=1e-6)
+            float(st_t.obj_p0[2]) + cfg.extract_dz, abs=1e-6)
+        np.testing.assert_allclose(np.asarray(S.PLANS[task](cfg, held, st_t).wps)[3, :2], np.asarray(st_t.obj_p0)[:2],
+                                   atol=1e-6)  # straight above where the cube stood
 
 
 def test_lift_height_is_fixed_at_the_start_not_chasing_the_held_cube():

@@ -60,10 +60,14 @@ UNHANG_MAX_TURN = 0.26  # rad (15 deg): the grasp follows the mug's start orient
 UNHANG_CLEAR_Z = 0.33  # gripper-site height over the approach point before coming down to it (the post ends at 0.32)
 SERVO_TRUST = 0.02  # metres
 STACK_DZ = 0.057  # gripper site above the lower cube's centre at release (resting cube centres: 0.050)
-# a finger pad (box 18 x 16 mm) of the open hand: its centre PAD_REACH from the hand's axis, half its width
-PAD_REACH, PAD_HALF = 0.048, 0.009
+# a finger pad of the open hand (box 18 mm wide, 16 mm thick along the closing direction): its centre PAD_REACH
+# from the hand's axis, PAD_HALF its half thickness
+PAD_REACH, PAD_HALF = 0.048, 0.008
 CUBE_RADIUS, MUG_RADIUS = 0.0354, 0.0424  # half-diagonals of the 5 cm cube and the 6 cm mug body (mjcf)
-GRASP_CLEAR = 0.01  # a cube grasp turns to its other faces where a pad would come down closer than this
+# a cube grasp turns to its other faces where a pad's outer face would come down closer than this to an obstacle's
+# bounding circle: 0 turns for a cube up to 9.1 cm away along the closing direction (a cube of any yaw can be hit
+# there), not at the 10 cm fresh layouts keep between a cube and the mug
+GRASP_CLEAR = 0.0
 PLACE_SPOTS = ((0.38, 0.0), (0.46, 0.06), (0.38, 0.1), (0.5, -0.04), (0.44, -0.06))
 
 
@@ -104,9 +108,10 @@ class ExpertState(NamedTuple):
     # [3] executed minus proposed position of the last step (a residual's correction; 0 without one): a waypoint
     # counts as reached where the arm reached the command it was given (``follow``)
     shift: jax.Array
-    # the chosen cube's height at the episode's start: the lift after the grasp goes above it (a height taken from
-    # the held cube as it rises would rise with it, and the arm chased it up to 0.6 m until the waypoint timed out)
-    obj_z0: jax.Array
+    # [3] the chosen cube's centre at the episode's start: the lifts after the grasp go above it (a height taken
+    # from the held cube as it rises would rise with it, and the arm chased it up to 0.6 m until the waypoint timed
+    # out), the slow first lift straight above it (``_pick_and_place``)
+    obj_p0: jax.Array
     # [2] the chosen cube's centre (x, y) at the last step the hand held it (a closed or loosened grip), written by
     # ``follow``: a stack lets go and retreats over this frozen point. Centred on the cube as it is *now*, a finger
     # that pushed the cube while opening moved the target with it, and the hand walked 2.5-9 cm sideways and
@@ -231,8 +236,9 @@ def held_offset(z, held_pos):
 def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat=None, offset=None,
                     release_xy=None):
     """Approach above, descend, close, lift (slowly, then at speed), carry, lower, open, retreat. ``place_pos`` is
-    where the object's centre goes; the lift after the grasp goes slowly to ``extract_dz`` above ``lift_from`` (the
-    cube's height at the episode's start), then to ``carry_z`` or 6 cm above ``lift_from``, whichever is higher. With ``offset`` (``held_offset``, measured from the object at
+    where the object's centre goes; ``lift_from`` is the cube's centre at the episode's start: the lift after the
+    grasp goes slowly to ``extract_dz`` straight above it, then to ``carry_z`` or 6 cm above its height,
+    whichever is higher. With ``offset`` (``held_offset``, measured from the object at
     ``grasp_pos``) the waypoints that carry the object add it, and the opening and the retreat centre the hand
     over ``release_xy``, the object's centre frozen at the last held step (``ExpertState.grip_xy``): a target
     that follows the offset or the object while the fingers open and slide walks the hand sideways, and a finger
@@ -246,8 +252,11 @@ def _pick_and_place(cfg, grasp_pos, grasp_quat, place_pos, lift_from, place_quat
         _wp(above, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, OPEN),
         _wp(grasp_pos, grasp_quat, CLOSED),
-        _wp(up(grasp_pos, lift_from + cfg.extract_dz), grasp_quat, CLOSED),
-        _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, lift_from + 0.06)), grasp_quat, CLOSED),
+        # straight above where the cube stood, not above the held cube as it is now: a grasp that closed off the
+        # cube's centre (the base policy's offset) pushes the cube along the fingers, and a target over the
+        # cube plus that offset ran ahead of the hand as it followed, until the waypoint timed out
+        _wp(up(lift_from, lift_from[2] + cfg.extract_dz), grasp_quat, CLOSED),
+        _wp(up(grasp_pos, jnp.maximum(cfg.carry_z, lift_from[2] + 0.06)), grasp_quat, CLOSED),
         _wp(up(site, jnp.maximum(cfg.carry_z, place_pos[2] + 0.06)), place_quat, CLOSED),
         # a guarded, slowing descent (3 cm and 1.2 cm above, each reached within 4 mm): lowered in one move at
         # full speed, the held object hits its support and bounces in the grasp
@@ -277,14 +286,14 @@ def _plan_into_bowl(cfg, z, st):
     x2 = jnp.clip(other[0] + away * 2 * BOWL_SLOT, bowl[0] - BOWL_MAX_X, bowl[0] + BOWL_MAX_X)
     target_xy = jnp.where(other_in, jnp.stack([x2, bowl[1]]), bowl - jnp.asarray([BOWL_SLOT, 0.0], z.dtype))
     place = jnp.concatenate([target_xy, jnp.asarray([0.03], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0))
 
 
 def _plan_out_of_bowl(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat, st.grasp_turn)
     place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0))
 
 
 def _plan_stack(cfg, z, st):
@@ -296,7 +305,7 @@ def _plan_stack(cfg, z, st):
     # pressed onto the lower cube, the contact stores energy that throws both on release
     place = other + jnp.asarray([0.0, 0.0, STACK_DZ], z.dtype)
     place_quat = stack_place_quat(st.grasp_yaw.astype(z.dtype), quat, other_q)
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0, place_quat, held_offset(z, pos),
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0, place_quat, held_offset(z, pos),
                                  st.grip_xy.astype(z.dtype)))
 
 
@@ -304,7 +313,7 @@ def _plan_unstack(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat, st.grasp_turn)
     place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
-    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_z0))
+    return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0))
 
 
 def _drawer_plan(cfg, z, target_opening):
@@ -526,7 +535,7 @@ def expert_reset(task, z) -> ExpertState:
         task=jnp.asarray(task, jnp.int32), obj=obj, place_xy=choose_place(task, z, obj), idx=jnp.int32(0),
         t_wp=jnp.int32(0), t=jnp.int32(0), done=jnp.asarray(False), mug_quat0=z[L.MUG_QUAT],
         rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
-        obj_z0=jnp.where(obj == 0, z[L.CUBE_A_POS][2], z[L.CUBE_B_POS][2]),
+        obj_p0=jnp.where(obj == 0, z[L.CUBE_A_POS], z[L.CUBE_B_POS]),
         grip_xy=jnp.where(obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(jnp.float32),
         grasp_yaw=_turned(_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))), turn).astype(jnp.float32),
         grasp_turn=turn,
