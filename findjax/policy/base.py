@@ -14,11 +14,11 @@ correct:
 - noise: Gaussian noise of std ``noise_m`` on every commanded position.
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
-Measured (H100, experiments/RESULTS.md, `benchmarks/gpu.sh calibrate`): these defaults give a **56.0 %** mean over
-1024 fresh layouts per task (10.6 % unhang to 90.2 % unstack), the paper's fine-tuned pi0.5 being ~55 %; the
-imperfection scaled by 0.75 / 1.5 gives 65.4 % / 41.3 %. That was with the expert at commit 733eaa2; the expert's
-changes after it (unhang's grasp and approach, the wait for a scene at rest, the fixed lift height, the stack's
-release and the mug's put-down spot of the seventh session) are not in those numbers.
+Measured (experiments/RESULTS.md, `benchmarks/gpu.sh calibrate`): these defaults give a **55.1 %** mean over
+1024 fresh layouts per task on an H200 (13.3 % unhang to 87.5 % unstack) with the expert at c40e348, the paper's
+fine-tuned pi0.5 being ~55 %; the imperfection scaled by 0.75 / 1.5 gave 65.4 % / 41.3 % (H100, 733eaa2). The
+twelfth session's expert changes (slow first lift, mug lifted before turning, grasp turned away from obstacles)
+gave 55.9 % against 56.5 % before them on CPU (64 per task, same layouts); not yet measured on a GPU.
 """
 from __future__ import annotations
 
