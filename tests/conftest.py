@@ -11,7 +11,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite's time is mostly XLA:CPU compiling MJX programs, and these tests run each program for a few hundred
 # steps: LLVM's optimisation passes cost more than they save. Level 0 keeps the program's semantics; float results
 # can differ in the last bits, and contact dynamics amplify that as they do any change to a compiled program (the
-# test of the stack or unhang expert, both xfail on 3 layouts, passed at level 0 and failed at the default level,
+# test of the stack or unhang expert, then marked xfail, passed on 3 layouts at level 0 and failed at the default level,
 # in one run each). Measured on 2 cores, cold cache: the whole suite 1245 s -> 1042 s; the programs ran ~3x
 # slower, an MJX scene's compile went 38 s -> 26 s. Set FINDJAX_TEST_XLA_OPT=1 to test at XLA's default level.
 _flags = os.environ.get("XLA_FLAGS", "")

@@ -21,19 +21,12 @@ def expert_eval(sim):
     return jax.jit(make_evaluator(sim.ws, reset, act, EPISODES))(jax.random.PRNGKey(1))
 
 
-# Measured below the 95 % bar on an H100 (experiments/RESULTS.md, 4096 fresh layouts, fifth session): stack 94.6 %
-# and unhang 90.8 %. The seventh session's fixes (stack's release, the mug's put-down spot) read 94.5 % (256) and
-# 99.5 % (192) on CPU; with the eighth session's still waypoints, 97.3 % (256) and 97.9 % (96); none of it on the
-# GPU yet. 3 layouts pass or fail by chance (and flip with any change to the compiled program). Not strict: a pass
-# is no news.
-KNOWN_BELOW_BAR = {2: "stack expert 94.6 % on 4096 (below the 95 % bar; open work in the agentic-loop issue)",
-                   7: "unhang expert 90.8 % on 4096 before the put-down fix (GPU not re-measured)"}
-
-
+# Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;
+# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail here until then). 3 layouts per task
+# pass or fail by chance at 95-99 % and flip with any change to the compiled program: a failure here is a prompt to
+# measure (experiments/calibrate_base.py), not proof of a regression.
 @pytest.mark.parametrize("task", range(8))
-def test_scripted_expert_solves_every_task(expert_eval, task, request):
-    if task in KNOWN_BELOW_BAR:
-        request.applymarker(pytest.mark.xfail(strict=False, reason=KNOWN_BELOW_BAR[task]))
+def test_scripted_expert_solves_every_task(expert_eval, task):
     assert np.asarray(expert_eval.feasible)[task].all()
     rate, mean = success_rates(expert_eval)
     assert rate[task] >= 0.95, (task, rate)
