@@ -3,9 +3,9 @@
 ``plan(task, obj, place_xy, z)`` gives, for the scene z *now*, a fixed-length list of ``K`` waypoints
 (8-D actions: position, hand quaternion, gripper), a minimum hold per waypoint (control steps), a position
 tolerance per waypoint, the number of valid waypoints, which waypoints must be reached with the hand at
-rest and which are approached slowly; one ``lax.switch`` on the task picks the plan. Waypoints are recomputed every step from the current z, so an
-approach follows an object that moved; the object (which cube) and the free table spot for a put-down are fixed at
-the episode's start.
+rest and which are approached slowly (a ``Plan``); one ``lax.switch`` on the task picks the plan. Waypoints are
+recomputed every step from the current z, so an approach follows an object that moved; the object (which cube),
+the free table spot for a put-down and the grasp's turn are fixed at the episode's start.
 
 The policy (``expert_step``) holds the current waypoint until the gripper site is within its tolerance and its
 hold time has passed (and, where marked, the hand is at rest), or ``max_wp_steps`` ran out, then moves on; it
@@ -42,7 +42,7 @@ BRANCH_A = (0.63, -0.02, 0.22)  # branch axis (world): post end ...
 BRANCH_B = (0.53, -0.02, 0.25)  # ... tip end
 HANDLE_LOCAL = (0.0, 0.046, 0.0025)  # mug handle loop centre in the mug frame
 MUG_GRASP_DZ = 0.015  # gripper site above the mug centre when grasping
-HANG_TURN_Z = 0.17  # site height the taken mug is lifted to before it turns: its bottom 1 cm above a stack of two cubes
+HANG_TURN_Z = 0.17  # site height the taken mug rises to before it turns: its bottom 1 cm over a stack of two cubes
 # the handle loop's opening (inner rectangle) centre in the mug frame: inner y 0.030..0.056, z -0.024..0.029
 LOOP_LOCAL = (0.0, 0.043, 0.0025)
 LOOP_TIP_X, LOOP_TIP_Z = 0.535, 0.2575  # loop centre passing the upturned tip: 11 mm clear of its top and the branch's underside
@@ -87,8 +87,8 @@ class ExpertConfig(NamedTuple):
     # ran into the hanging mug or closed 1 cm off its centre (experiments/RESULTS.md)
     still_speed: float = 0.001
     # a waypoint marked ``slow`` is commanded at most this far from the gripper site per control step (0.25 m/s;
-    # the arm's own limit is ``SimConfig.max_ee_step``, 15 mm). The first lift after a grasp is slow, up to
-    # ``extract_dz`` above the object's start height: lifted at full speed the hand drifted ~1 cm sideways
+    # the arm's own limit is ``SimConfig.max_ee_step``, 15 mm). The first lift after a grasp is slow, to
+    # ``extract_dz`` straight above the cube's start position: lifted at full speed the hand drifted ~1 cm sideways
     # (towards the robot) in the first few steps, and a cube taken from the bowl caught on its rim (the wall's
     # top is 32 mm up) and turned in the grasp (experiments/RESULTS.md)
     slow_speed: float = 0.005
@@ -497,7 +497,7 @@ PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_o
 def plan(cfg: ExpertConfig, st: ExpertState, z) -> Plan:
     """The ``Plan`` of ``st.task`` for one workspace and the scene ``z`` as it is now, with what was fixed at the
     episode's start read from ``st`` (the cube, the put-down spot, the mug's start orientation, the cube's start
-    height)."""
+    position, the grasp's turn)."""
     branches = [lambda z, st, f=f: f(cfg, z, st) for f in PLANS]
     return jax.lax.switch(jnp.clip(st.task, 0, len(PLANS) - 1), branches, z, st)
 
@@ -537,7 +537,8 @@ def expert_reset(task, z) -> ExpertState:
         rest_t=jnp.int32(0), shift=jnp.zeros(3, jnp.float32),
         obj_p0=jnp.where(obj == 0, z[L.CUBE_A_POS], z[L.CUBE_B_POS]),
         grip_xy=jnp.where(obj == 0, z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2]).astype(jnp.float32),
-        grasp_yaw=_turned(_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))), turn).astype(jnp.float32),
+        grasp_yaw=_turned(_wrap90(_yaw(jnp.where(obj == 0, z[L.CUBE_A_QUAT], z[L.CUBE_B_QUAT]))),
+                          turn).astype(jnp.float32),
         grasp_turn=turn,
         ee_prev=z[L.EE_POS].astype(jnp.float32),
     )
