@@ -91,6 +91,13 @@ def summarize(r: dict) -> None:
                 after = ", ".join(f"{NAMES[t]} {int(np.sum(m & (r['task'] == t)))}" for t in range(8)
                                   if np.any(m & (r["task"] == t)))
                 print(f"  {name}: {int(m.sum())} ({m.sum() / max(n, 1):.2%}); after {after}")
+    # the episodes that knocked the mug over: it started upright on a support or hanging and ended neither (upright:
+    # within 20 deg of vertical, Thresholds.upright_cos; hanging: its centre above Thresholds.hang_min_z)
+    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
+    over = ok[0] & ~ok[1]
+    by = ", ".join(f"{NAMES[t]} {int(np.sum(over & (r['task'] == t)))}" for t in range(8)
+                   if np.any(over & (r["task"] == t)))
+    print(f"episodes that left the mug neither upright nor hanging: {int(over.sum())}" + (f" ({by})" if by else ""))
 
 
 def _tilt_deg(q):
