@@ -8,7 +8,7 @@ default base policy, like experiments/reset_free.py, and keeps for every ended e
 verdict, the length, whether a recovery followed and its category, the scene state at its start (``z_pre``) and at its last step
 (``z_end``), the gripper site at its start and the task of the episode before it in that workspace. Prints the
 in-loop success per task and, per task, the success split by the task that came before (the scene the loop left
-is what fresh layouts do not have). Small batches (16) on CPU; the same on a GPU at any size.
+is what fresh layouts do not have), the recoveries by category, and the episodes that knocked the mug over. Small batches (16) on CPU; the same on a GPU at any size.
 """
 from __future__ import annotations
 
