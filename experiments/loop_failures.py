@@ -5,10 +5,11 @@
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
-verdict, the length, whether a recovery followed and its category, the scene state at its start (``z_pre``) and at its last step
-(``z_end``), the gripper site at its start and the task of the episode before it in that workspace. Prints the
-in-loop success per task and, per task, the success split by the task that came before (the scene the loop left
-is what fresh layouts do not have), the recoveries by category, and the episodes that knocked the mug over. Small batches (16) on CPU; the same on a GPU at any size.
+verdict, the length, whether a recovery followed and its category, the scene state at its start (``z_pre``) and
+at its last step (``z_end``), the gripper site at its start and the task of the episode before it in that
+workspace. Prints the in-loop success per task and, per task, the success split by the task that came before
+(the scene the loop left is what fresh layouts do not have), the recoveries by category, and the episodes that
+knocked the mug over. Small batches (16) on CPU; the same on a GPU at any size.
 """
 from __future__ import annotations
 
@@ -93,11 +94,13 @@ def summarize(r: dict) -> None:
                 print(f"  {name}: {int(m.sum())} ({m.sum() / max(n, 1):.2%}); after {after}")
     # the episodes that knocked the mug over: it started upright on a support or hanging and ended neither (upright:
     # within 20 deg of vertical, Thresholds.upright_cos; hanging: its centre above Thresholds.hang_min_z)
-    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
-    over = ok[0] & ~ok[1]
-    by = ", ".join(f"{NAMES[t]} {int(np.sum(over & (r['task'] == t)))}" for t in range(8)
-                   if np.any(over & (r["task"] == t)))
-    print(f"episodes that left the mug neither upright nor hanging: {int(over.sum())}" + (f" ({by})" if by else ""))
+    if "z_pre" in r and "z_end" in r:
+        ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12)
+              for zz in (r["z_pre"], r["z_end"])]
+        over = ok[0] & ~ok[1]
+        by = ", ".join(f"{NAMES[t]} {int(np.sum(over & (r['task'] == t)))}" for t in range(8)
+                       if np.any(over & (r["task"] == t)))
+        print(f"episodes that left the mug neither upright nor hanging: {int(over.sum())}" + (f" ({by})" if by else ""))
 
 
 def _tilt_deg(q):

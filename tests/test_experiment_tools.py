@@ -81,8 +81,9 @@ def test_loop_failures_explain_counts_twisted_mugs(capsys):
 
 
 def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
-    """The summary's last line (quoted in RESULTS.md): episodes, the mean of the per-task rates (tasks that
-    occurred), and the recoveries."""
+    """The summary's lines quoted in RESULTS.md: episodes, the mean of the per-task rates (tasks that occurred) and
+    the recoveries; the recoveries by category and the episodes that knocked the mug over, where the record has
+    them."""
     lf = _load("loop_failures")
     capsys.readouterr()
     # unhang 1 of 2, stack 2 of 2, cube into bowl 0 of 1: per-task mean (0.5 + 1 + 0) / 3; one recovery in 5
@@ -91,6 +92,20 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
     lf.summarize(r)
     last = capsys.readouterr().out.splitlines()[-1]
     assert last == "episodes 5, mean of the per-task rates 50.0%, scene recoveries after 1 (20.00%)"
+    # with the recovery's category and the scenes: the category line, and the episode that knocked the mug over
+    # (the first unhang: hanging at its start, lying on its side at its end; the others keep it upright)
+    from findjax.sim import layout as L
+
+    z = np.zeros((5, L.Z_SIZE), np.float32)
+    z[:, L.MUG_QUAT] = (1.0, 0.0, 0.0, 0.0)
+    z[:, L.MUG_POS] = (0.4, 0.1, 0.045)
+    z_pre, z_end = z.copy(), z.copy()
+    z_pre[0, L.MUG_POS] = (0.59, -0.02, 0.18)
+    z_end[0, L.MUG_QUAT] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # 90 deg about x
+    lf.summarize({**r, "category": np.asarray([-1, -1, -1, 2, -1]), "z_pre": z_pre, "z_end": z_end})
+    out = capsys.readouterr().out.splitlines()
+    assert out[-2] == "  outside reachable workspace: 1 (20.00%); after stack 1"
+    assert out[-1] == "episodes that left the mug neither upright nor hanging: 1 (unhang_mug 1)"
 
 
 def test_residual_probe_problem_base_expert_and_waypoints():
