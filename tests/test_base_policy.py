@@ -264,3 +264,29 @@ def test_mug_put_down_spot_avoids_both_cubes_and_the_branch_tip():
     # the cube task with the same scene moves cube a: it avoids cube b and the mug, not cube a's own place
     got_cube = np.asarray(S.choose_place(1, z, np.int32(0)))
     assert np.linalg.norm(got_cube - spots[3]) > 0.05 and np.linalg.norm(got_cube - z[L.MUG_POS][:2]) > 0.05
+
+
+def test_cube_grasp_turns_away_from_a_mug_its_fingers_would_hit():
+    """``grasp_turn``: a mug 6.4 cm from the cube along the closing direction (world y at yaw 0) turns the grasp to
+    the cube's other faces, fixed in the episode's state and used by the plan; the same mug along x, or 15 cm away,
+    or a cube task's mug hanging on the tree does not; the turned yaw stays within +-90 deg."""
+    cfg = S.ExpertConfig()
+    z = _z_for(0)
+    z[L.CUBE_A_POS], z[L.CUBE_A_QUAT] = (0.41, 0.02, 0.025), (1.0, 0.0, 0.0, 0.0)
+    z[L.CUBE_B_POS] = (0.55, -0.15, 0.025)
+    z[L.MUG_QUAT] = (1.0, 0.0, 0.0, 0.0)
+    cases = {(0.41, 0.084, 0.045): True, (0.474, 0.02, 0.045): False, (0.41, 0.17, 0.045): False,
+             (0.41, 0.084, 0.18): False}
+    for mug, expect in cases.items():
+        z[L.MUG_POS] = mug
+        assert bool(S.grasp_turn(jax.numpy.asarray(z), np.int32(0))) is expect, mug
+        st = S.expert_reset(0, z)._replace(obj=np.int32(0))
+        st = st._replace(grasp_turn=S.grasp_turn(jax.numpy.asarray(z), np.int32(0)))
+        yaw = _hand_yaw(np.asarray(S.PLANS[0](cfg, z, st).wps)[1, 3:7]) - _hand_yaw(np.asarray(S.DOWN_QUAT))
+        assert abs((yaw + 180) % 360 - 180) == pytest.approx(90.0 if expect else 0.0, abs=1e-3), (mug, yaw)
+    for deg in (-44.0, -10.0, 0.0, 30.0, 44.0):  # either side of 0: the turn goes the short way
+        y = float(S._turned(np.float32(np.radians(deg)), True))
+        assert abs(np.degrees(y)) <= 90.0 + 1e-4 and abs(abs(np.degrees(y) - deg) - 90.0) < 1e-3
+    # a drawer or mug task never turns a cube grasp
+    z[L.MUG_POS] = (0.41, 0.084, 0.045)
+    assert not bool(S.expert_reset(4, z).grasp_turn)
