@@ -33,8 +33,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from findjax import _lapack
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
+
+# MJX's step factors two batched 28 x 28 matrices side by side; with jaxlib 0.10 on CPU that deadlocks above 83
+# workspaces unless the batch is sliced (findjax/_lapack.py)
+_lapack.apply()
 
 MJCF_DIR = pathlib.Path(os.environ.get("FINDJAX_MJCF_DIR", pathlib.Path(__file__).resolve().parents[2] / "mjcf"))
 SCENE_XML = MJCF_DIR / "workspace.xml"
