@@ -20,17 +20,16 @@ def _spd(key, batch, n):
     return k @ jnp.swapaxes(k, -1, -2) + n * jnp.eye(n)
 
 
-def test_the_lowerings_are_wrapped_and_slices_stay_under_the_fan_out_limit():
+def test_the_lowerings_are_wrapped_and_call_the_kernel_one_matrix_at_a_time():
     from jax._src.interpreters import mlir
     from jax._src.lax import linalg
 
     for prim in (linalg.cholesky_p, linalg.lu_p, linalg.triangular_solve_p):
         assert getattr(mlir._platform_specific_lowerings["cpu"][prim].rule, _lapack._MARK, False), prim
-    a = jax.ShapeDtypeStruct((1, 28, 28), jnp.float32)
-    assert _lapack.slice_rows([a]) == 83  # 83 x 28 x 28 x 4 B = 260,288 <= 262,144 < 84 x ...
-    b = jax.ShapeDtypeStruct((1, 28, 1), jnp.float32)
-    assert _lapack.slice_rows([a, b]) == 80  # a triangular solve: both operands count (3,248 B a matrix)
-    assert _lapack.slice_rows([jax.ShapeDtypeStruct((1, 600, 600), jnp.float32)]) == 1
+    a = jnp.zeros((2, 32, 28, 28))
+    hlo = jax.jit(jnp.linalg.cholesky).lower(a).as_text()
+    calls = [line for line in hlo.splitlines() if "lapack_spotrf" in line and "custom_call" in line]
+    assert calls and all("tensor<28x28xf32>" in c and "32x28x28" not in c for c in calls), calls
 
 
 @pytest.mark.parametrize("batch", [83, 200, (3, 70)])
@@ -44,11 +43,12 @@ def test_a_sliced_batch_gives_the_same_numbers_as_the_kernel_on_each_slice(batch
     lu_solve = jax.jit(lambda m, v: jnp.linalg.solve(m, v[..., None])[..., 0])
     whole = [f(a.reshape(shape + (28, 28)), *([rhs.reshape(shape + (28,))] if f is not chol else []))
              for f in (chol, solve, lu_solve)]
-    # slices of 50 are under the limit, so the kernel runs them as jax ships it
-    parts = [[f(a[i:i + 50], *([rhs[i:i + 50]] if f is not chol else [])) for i in range(0, n_total, 50)]
+    # one matrix at a time, as jax ships the kernel for an unbatched call
+    parts = [[f(a[i:i + 1], *([rhs[i:i + 1]] if f is not chol else [])) for i in range(0, n_total, 25)]
              for f in (chol, solve, lu_solve)]
     for w, p in zip(whole, parts):
-        np.testing.assert_array_equal(np.asarray(w).reshape(np.concatenate(p).shape), np.concatenate(p))
+        w = np.asarray(w).reshape((n_total,) + np.asarray(p[0]).shape[1:])[::25]
+        np.testing.assert_array_equal(w, np.concatenate(p))
     ref = np.linalg.cholesky(np.asarray(a, np.float64))
     np.testing.assert_allclose(np.asarray(whole[0]).reshape(ref.shape), ref, rtol=1e-4, atol=1e-4)
     x = np.linalg.solve(np.asarray(a, np.float64), np.asarray(rhs, np.float64)[..., None])[..., 0]
