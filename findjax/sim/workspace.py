@@ -37,8 +37,8 @@ from findjax import _lapack
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
 
-# MJX's step factors two batched 28 x 28 matrices side by side; with jaxlib 0.10 on CPU that deadlocks above 83
-# workspaces unless the batch is sliced (findjax/_lapack.py)
+# MJX's step factors two batched 28 x 28 matrices side by side; with jaxlib 0.10 on CPU that can deadlock XLA's
+# thread pool (seen at 64 and 128 workspaces on 2 cores) unless each kernel call gets one matrix (findjax/_lapack.py)
 _lapack.apply()
 
 MJCF_DIR = pathlib.Path(os.environ.get("FINDJAX_MJCF_DIR", pathlib.Path(__file__).resolve().parents[2] / "mjcf"))
