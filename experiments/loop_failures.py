@@ -2,6 +2,9 @@
 
     python experiments/loop_failures.py --workspaces 16 --steps 3000 --out loop_failures.npz
     python experiments/loop_failures.py --explain loop_failures.npz   # the tables again, and the failed unhangs
+    python experiments/loop_failures.py --workspaces 32 --steps 6000 --seed 3 --trace --out lf.npz
+        # also every step of every workspace (~15 MB for this size): each hang that knocked the mug over, step by
+        # step in the mug's frame, and each failed unhang's waypoints (how long each took, which were given up)
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
@@ -29,7 +32,7 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 
 
-def collect(which: str, W: int, steps: int, chunk: int, seed: int) -> dict:
+def collect(which: str, W: int, steps: int, chunk: int, seed: int, trace: bool = False) -> dict:
     ws = Workspace()
     reset, act = make_base_policy(Imperfection.perfect() if which == "expert" else Imperfection())
     init, step = make_loop(ws, W, reset, act)
@@ -39,18 +42,29 @@ def collect(which: str, W: int, steps: int, chunk: int, seed: int) -> dict:
     def run_chunk(st, key):
         def body(s, k):
             z_pre = s.z_pre
-            s, ev, (z, _, _, _) = step(s, k, params)
-            return s, (ev.ended, ev.task, ev.success, ev.intervention, ev.category, ev.ep_len, z_pre, z)
+            task, ep_t = s.task, s.ep_t
+            ex = s.policy.expert if hasattr(s.policy, "expert") else s.policy
+            wp = ex.idx
+            hand = jax.vmap(ws.ee_pose)(s.sim)[1]
+            s, ev, (z, _, action, _) = step(s, k, params)
+            out = (ev.ended, ev.task, ev.success, ev.intervention, ev.category, ev.ep_len, z_pre, z)
+            # --trace: every step of every workspace (the scene before the step, the executed action, the task,
+            # the step within the episode, the expert's waypoint index and the hand's orientation)
+            return s, out + ((z, action, task, ep_t, wp, hand) if trace else ())
         return jax.lax.scan(body, st, jax.random.split(key, chunk))
 
     key = jax.random.PRNGKey(seed)
     st = jax.jit(lambda k: init(k, params))(jax.random.fold_in(key, 0))
     out = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "category", "length", "z_pre",
                            "z_end")}
+    tr = {k: [] for k in ("trace_z", "trace_action", "trace_task", "trace_t", "trace_wp",
+                                                "trace_hand_quat")} if trace else {}
     for n in range(-(-steps // chunk)):
         t0 = time.perf_counter()
-        st, (ended, task, succ, interv, cat, length, z_pre, z) = jax.device_get(
-            run_chunk(st, jax.random.fold_in(key, n + 1)))
+        st, res = jax.device_get(run_chunk(st, jax.random.fold_in(key, n + 1)))
+        ended, task, succ, interv, cat, length, z_pre, z = res[:8]
+        for name, arr in zip(tr, res[8:]):
+            tr[name].append(arr)
         ti, wi = np.nonzero(ended)
         for name, arr in (("task", task), ("success", succ), ("intervention", interv), ("category", cat),
                           ("length", length), ("z_pre", z_pre), ("z_end", z)):
@@ -67,6 +81,7 @@ def collect(which: str, W: int, steps: int, chunk: int, seed: int) -> dict:
     prev = np.where(~first & np.r_[False, r["intervention"][:-1]], -1, prev)
     r["prev_task"] = prev
     r["ee_start"] = r["z_pre"][:, L.EE_POS]
+    r.update({k: np.concatenate(v) for k, v in tr.items()})  # [steps, W, ...]
     return r
 
 
@@ -127,6 +142,61 @@ def explain_unhang(r: dict, near_deg: float = 15.0) -> None:
           f"{tilt0[far].max() if far.any() else float('nan'):.0f} deg), within: {int((~far).sum())}")
 
 
+def explain_hang(r: dict, moved_mm: float = 5.0) -> None:
+    """With ``--trace``: the hangs that knocked the mug over, step by step. For each, the waypoint during which the
+    mug first moved ``moved_mm`` from where it stood, and then, in the mug's frame at the episode's start (x: the
+    fingers' closing direction of the grasp, y: towards the handle), the gripper site relative to the mug, the
+    site's speed and the commanded grip, and which way the mug was pushed."""
+    hang = NAMES.index("hang_mug")
+    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
+    over = np.flatnonzero((r["task"] == hang) & ok[0] & ~ok[1])
+    print(f"hangs that left the mug neither upright nor hanging: {len(over)}")
+    tz, ta, twp = r["trace_z"], r["trace_action"], r["trace_wp"]
+    for i in over:
+        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
+        t = np.arange(end - n + 1, end + 1)
+        z = tz[t, w]
+        m0, q0 = z[0, L.MUG_POS], z[0, L.MUG_QUAT]
+        R0 = np.asarray(rot.to_mat(np.asarray(q0, np.float32)))
+        d = np.linalg.norm(z[:, L.MUG_POS] - m0, axis=-1)
+        k = int(np.argmax(d > moved_mm / 1000)) if (d > moved_mm / 1000).any() else n - 1
+        print(f"  episode {i} (workspace {w}, steps {t[0]}-{t[-1]}, after "
+              f"{'a fresh layout' if r['prev_task'][i] < 0 else NAMES[r['prev_task'][i]]}): mug moved "
+              f"{moved_mm:.0f} mm at episode step {k}, waypoint {int(twp[t[k], w])}")
+        for j in range(max(0, k - 6), min(n, k + 4)):
+            rel = R0.T @ (z[j, L.EE_POS] - m0) * 1000
+            push = R0.T @ (z[j, L.MUG_POS] - m0) * 1000
+            v = np.linalg.norm(z[j, L.EE_POS] - z[max(j - 1, 0), L.EE_POS]) * 1000
+            cmd = R0.T @ (ta[t[j], w, :3] - m0) * 1000
+            print(f"    step {j:3d} wp {int(twp[t[j], w]):2d}: site - mug ({rel[0]:6.1f}, {rel[1]:6.1f}, {rel[2]:6.1f}) "
+                  f"mm, command ({cmd[0]:6.1f}, {cmd[1]:6.1f}, {cmd[2]:6.1f}), speed {v:4.1f} mm/step, grip "
+                  f"{ta[t[j], w, 7]:.1f}, opening {z[j, L.GRIPPER_OPENING]:.3f}, mug moved ({push[0]:5.1f}, "
+                  f"{push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
+
+
+def _timeline(wp) -> str:
+    """"waypoint:steps" for each waypoint of one episode's trace, in order (``*``: held until ``max_wp_steps``)."""
+    cut = np.flatnonzero(np.diff(wp)) + 1
+    runs = np.split(wp, cut)
+    return " ".join(f"{int(r[0])}:{len(r)}{'*' if len(r) >= 60 else ''}" for r in runs)
+
+
+def explain_unhang_trace(r: dict) -> None:
+    """With ``--trace``: each failed unhang's waypoints (index:steps spent, ``*`` where it was given up), the mug's
+    position and tilt at the start and the end, and the gripper site at the start."""
+    fail = np.flatnonzero((r["task"] == NAMES.index("unhang_mug")) & ~r["success"])
+    print(f"failed unhangs, step by step: {len(fail)}")
+    tz, twp = r["trace_z"], r["trace_wp"]
+    for i in fail:
+        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
+        t = np.arange(end - n + 1, end + 1)
+        z0, z1 = tz[t[0], w], tz[t[-1], w]
+        f = lambda v: "(" + ", ".join(f"{x * 1000:.0f}" for x in v) + ")"  # noqa: E731
+        print(f"  episode {i}: mug {f(z0[L.MUG_POS])} mm tilt {_tilt_deg(z0[L.MUG_QUAT]):.0f} -> {f(z1[L.MUG_POS])} "
+              f"tilt {_tilt_deg(z1[L.MUG_QUAT]):.0f}; site at the start {f(z0[L.EE_POS])}; waypoints "
+              f"{_timeline(twp[t, w])}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--explain", default=None, metavar="NPZ", help="print the tables of a saved --out file, and its "
@@ -137,14 +207,23 @@ def main(argv=None):
     p.add_argument("--chunk", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
+    p.add_argument("--trace", action="store_true", help="keep every step of every workspace in the file (about "
+                   "0.2 kB per workspace-step) and explain the hangs that knocked the mug over from it")
     a = p.parse_args(argv)
     if a.explain:
         d = np.load(a.explain)
         r = {k: d[k] for k in d}
         summarize(r)
-        return explain_unhang(r)
-    r = collect(a.policy, a.workspaces, a.steps, a.chunk, a.seed)
+        explain_unhang(r)
+        if "trace_z" in r:
+            explain_hang(r)
+            explain_unhang_trace(r)
+        return None
+    r = collect(a.policy, a.workspaces, a.steps, a.chunk, a.seed, a.trace)
     summarize(r)
+    if a.trace:
+        explain_hang(r)
+        explain_unhang_trace(r)
     np.savez_compressed(a.out, **r)
     print("wrote", a.out)
 

@@ -163,3 +163,37 @@ def test_reset_free_arguments_are_checked_before_anything_runs(capsys):
             rf.main(argv)
         assert e.value.code == 2
         assert flag in capsys.readouterr().err, argv
+
+
+def test_loop_failures_trace_explainers(capsys):
+    """``--trace``'s readers: the waypoint timeline (index:steps, ``*`` at ``max_wp_steps``), the hang that knocked
+    the mug over (the step and waypoint where the mug first moved 5 mm, the site in the mug's frame), and the
+    failed unhang's waypoints. One workspace, 70 steps: a hang on steps 0-9, an unhang on steps 10-69."""
+    lf = _load("loop_failures")
+    capsys.readouterr()
+    assert lf._timeline(np.asarray([0, 0, 1, 2, 2, 2])) == "0:2 1:1 2:3"
+    assert lf._timeline(np.r_[np.zeros(60, int), [1]]) == "0:60* 1:1"
+    T = 70
+    z = np.zeros((T, 1, L.Z_SIZE), np.float32)
+    z[:, 0, L.MUG_QUAT] = (1.0, 0.0, 0.0, 0.0)
+    z[:, 0, L.MUG_POS] = (0.4, 0.0, 0.045)
+    z[:10, 0, L.EE_POS] = (0.39, 0.0, 0.1)  # the site 1 cm behind the mug's centre along x (the mug frame's x)
+    z[6:10, 0, L.MUG_POS] = (0.41, 0.0, 0.045)  # pushed 1 cm along +x from step 6
+    z[6:10, 0, L.MUG_QUAT] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # and on its side
+    wp = np.zeros((T, 1), np.int32)
+    wp[4:10] = 2
+    wp[20:] = 5
+    z_end = z[[9, 69], 0]
+    r = {"task": np.asarray([NAMES.index("hang_mug"), NAMES.index("unhang_mug")]),
+         "success": np.asarray([False, False]), "prev_task": np.asarray([-1, 6]), "workspace": np.asarray([0, 0]),
+         "step": np.asarray([9, 69]), "length": np.asarray([10, 60]), "z_pre": z[[0, 10], 0], "z_end": z_end,
+         "trace_z": z, "trace_action": np.zeros((T, 1, 8), np.float32), "trace_wp": wp}
+    lf.explain_hang(r)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "hangs that left the mug neither upright nor hanging: 1"
+    assert "mug moved 5 mm at episode step 6, waypoint 2" in out[1]
+    assert out[2].startswith("    step   0 wp  0: site - mug ( -10.0,    0.0,   55.0) mm")
+    lf.explain_unhang_trace(r)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "failed unhangs, step by step: 1"
+    assert out[1].endswith("waypoints 0:10 5:50")

@@ -79,6 +79,12 @@ class ExpertConfig(NamedTuple):
     # steps held above the mug before descending onto it: the hand's turn to the grasp yaw (up to 90 deg at the
     # IK's 0.12 rad per step) finishes there; descending while still turning drifts the fingers onto the rim
     settle_steps: int = 12
+    # the hang's wait 5 cm above the mug before its final descent, counted from leaving the point 10 cm above: the
+    # hang grasp has one yaw (the mug's handle must end towards +y), so the hand may have to turn by up to 180 deg,
+    # and in the loop it turned at 2.5-3.5 deg per control step (the joint step limit and the servos' lag). A hand
+    # still turning as it came down put a pad on the rim and pushed the mug over: in the loop, after a cube task
+    # had left the hand at a cube's yaw, hangs succeeded 70-94 % of the time (experiments/RESULTS.md)
+    hang_turn_steps: int = 30
     # the last waypoint is left only after every object has been at rest this many consecutive steps (``follow``)
     final_steps: int = 5
     # a waypoint marked ``still`` counts as reached only while the gripper site moved less than this in the last
@@ -421,14 +427,14 @@ def _plan_hang(cfg, z, st):
         _wp(z[L.EE_POS], q_hang, OPEN),
         _wp(site_rest.at[2].add(0.12), q_hang, OPEN),
     ]
-    hold = [cfg.settle_steps, 2, 3, cfg.grip_steps, 0, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
+    hold = [cfg.settle_steps, cfg.hang_turn_steps, 3, cfg.grip_steps, 0, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
     tol = [0.004, 0.004, 0.004, 1.0, 0.01, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
-    # In the loop a hand that passed the point 5 cm above the grasp at 5 mm per step went on sideways while
-    # descending and put a finger on the rim (the mug tipped over). Marking that waypoint ``still`` stopped it but
-    # took fresh-layout hangs from 97 % to 78 % on CPU (the fingers then stayed on the rim, 1 cm up, until the
-    # waypoint timed out; not understood), ``slow`` to 91 % (32 episodes each): neither is used
-    # (experiments/RESULTS.md)
-    return _pad(wps, hold, tol)
+    # the final descent onto the mug is ``slow``: commanded in one 5 cm step, the arm's path curved 1-5 cm along the
+    # fingers' closing direction on the way down, a pad came down on the rim and pushed the mug over (the plan,
+    # following the mug, then chased it). Moved 5 mm at a time the path stays straight. In the loop on CPU, hangs
+    # that left the mug neither upright nor hanging: 10 in 560 before, 6 in 293 with this alone (most of them hands
+    # still turning), 0 in 293 with ``hang_turn_steps`` too (experiments/RESULTS.md)
+    return _pad(wps, hold, tol, slow=(2,))
 
 
 def _plan_unhang(cfg, z, st):
@@ -486,8 +492,11 @@ def _plan_unhang(cfg, z, st):
     hold = [0, 0, 3, cfg.grip_steps, 3, UNHANG_TURN_STEPS, 2, 2, 0, 10, 3, cfg.grip_steps, 0]
     tol = [0.03, 0.01, 0.004, 1.0, 0.004, 0.004, 0.004, 0.005, 0.015, 0.015, 0.004, 1.0, 0.02]
     # the approach and the grasp are left with the hand at rest: the fingers come down beside the hanging mug along
-    # its axis, and a hand still moving from the last segment hit it or closed off its centre of mass
-    return _pad(wps, hold, tol, still=(1, 2))
+    # its axis, and a hand still moving from the last segment hit it or closed off its centre of mass. The descent
+    # from the approach to the grasp (11 cm along the mug's axis) is ``slow``: commanded in one step, the path
+    # curved ~1 cm along the fingers even from rest, a pad hit the mug's top and swung it round the branch (in
+    # the loop, unhangs succeeded 82-85 % of the time before, 97-99 % after; experiments/RESULTS.md)
+    return _pad(wps, hold, tol, still=(1, 2), slow=(2,))
 
 
 PLANS = (_plan_into_bowl, _plan_out_of_bowl, _plan_stack, _plan_unstack, _plan_open, _plan_close, _plan_hang,
