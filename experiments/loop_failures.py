@@ -26,6 +26,7 @@ import numpy as np
 
 from findjax.agent.loop import CATEGORIES, LoopParams, make_loop
 from findjax.policy.base import Imperfection, make_base_policy
+from findjax.policy.scripted import ExpertConfig
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
 from findjax.sim.workspace import Workspace
@@ -174,11 +175,12 @@ def explain_hang(r: dict, moved_mm: float = 5.0) -> None:
                   f"{push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
 
 
-def _timeline(wp) -> str:
-    """"waypoint:steps" for each waypoint of one episode's trace, in order (``*``: held until ``max_wp_steps``)."""
+def _timeline(wp, give_up: int = ExpertConfig().max_wp_steps) -> str:
+    """"waypoint:steps" for each waypoint of one episode's trace, in order (``*``: held until ``give_up``, the
+    expert's ``max_wp_steps``)."""
     cut = np.flatnonzero(np.diff(wp)) + 1
     runs = np.split(wp, cut)
-    return " ".join(f"{int(r[0])}:{len(r)}{'*' if len(r) >= 60 else ''}" for r in runs)
+    return " ".join(f"{int(r[0])}:{len(r)}{'*' if len(r) >= give_up else ''}" for r in runs)
 
 
 def explain_unhang_trace(r: dict) -> None:
@@ -208,7 +210,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
     p.add_argument("--trace", action="store_true", help="keep every step of every workspace in the file (about "
-                   "0.2 kB per workspace-step) and explain the hangs that knocked the mug over from it")
+                   "0.3 kB per workspace-step before compression) and explain the hangs that knocked the mug over from it")
     a = p.parse_args(argv)
     if a.explain:
         d = np.load(a.explain)
