@@ -4,7 +4,8 @@
     python experiments/loop_failures.py --explain loop_failures.npz   # the tables again, and the failed unhangs
     python experiments/loop_failures.py --workspaces 32 --steps 6000 --seed 3 --trace --out lf.npz
         # also every step of every workspace (~15 MB for this size): each hang that knocked the mug over, step by
-        # step in the mug's frame, and each failed unhang's waypoints (how long each took, which were given up)
+        # step in the mug's frame, each failed unhang's waypoints (how long each took, which were given up), and
+        # each recovery for unstable physics or an object out of reach (when and on which waypoint)
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
@@ -199,6 +200,52 @@ def explain_unhang_trace(r: dict) -> None:
               f"{_timeline(twp[t, w])}")
 
 
+def explain_recoveries(r: dict) -> None:
+    """With ``--trace``: the recoveries for unstable physics and for an object outside the reachable box, each with
+    its episode's waypoints. Unstable: the step from which the scene stopped changing (the workspace holds its last
+    good state once the physics blew up) with the waypoint, the grip and every object there and 3 steps before.
+    Outside reach: which object left the box (``Thresholds.reach_lo`` / ``reach_hi``, or the table), when, on which
+    waypoint, and how fast it was moving."""
+    from findjax.sim.workspace import Thresholds
+
+    th = Thresholds()
+    lo, hi = np.asarray(th.reach_lo), np.asarray(th.reach_hi)
+    objs = (("cube a", L.CUBE_A_POS, L.CUBE_A_QUAT), ("cube b", L.CUBE_B_POS, L.CUBE_B_QUAT),
+            ("mug", L.MUG_POS, L.MUG_QUAT))
+    tz, twp, ta = r["trace_z"], r["trace_wp"], r["trace_action"]
+    mm = lambda v: "(" + ", ".join(f"{x * 1000:.0f}" for x in v) + ")"  # noqa: E731
+    sel = np.flatnonzero(r["intervention"] & np.isin(r["category"], (2, 3)))
+    print(f"recoveries for an object out of reach or unstable physics, step by step: {len(sel)}")
+    for i in sel:
+        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
+        t = np.arange(end - n + 1, end + 1)
+        z, wp = tz[t, w], twp[t, w]
+        prev = "a fresh layout" if r["prev_task"][i] < 0 else NAMES[r["prev_task"][i]]
+        print(f"  episode {i}: {NAMES[r['task'][i]]} after {prev}, {CATEGORIES[r['category'][i]]}; waypoints "
+              f"{_timeline(wp)}")
+        if r["category"][i] == 3:
+            same = np.all(z[1:] == z[:-1], axis=1)
+            k = n - 1
+            while k > 0 and same[k - 1]:
+                k -= 1
+            print(f"    frozen from episode step {k} (waypoint {int(wp[k])}), grip {ta[t[k], w, 7]:.1f}, opening "
+                  f"{z[k, L.GRIPPER_OPENING] * 1000:.0f} mm, site {mm(z[k, L.EE_POS])}")
+            for name, p, q in objs:
+                j = max(k - 3, 0)
+                print(f"      {name}: {mm(z[k, p])} mm, tilt {_tilt_deg(z[k, q]):.0f} deg; 3 steps before "
+                      f"{mm(z[j, p])}, tilt {_tilt_deg(z[j, q]):.0f}")
+        else:
+            for name, p, _ in objs:
+                pos = z[:, p]
+                out = np.any((pos < lo) | (pos > hi), axis=1)
+                if out.any():
+                    k = int(np.argmax(out))
+                    v = np.linalg.norm(pos[k] - pos[max(k - 1, 0)]) * 1000
+                    print(f"    {name} left the box at episode step {k} (waypoint {int(wp[k])}), grip "
+                          f"{ta[t[k], w, 7]:.1f}, at {mm(pos[k])} mm moving {v:.0f} mm per step; it started at "
+                          f"{mm(pos[0])}, the site was at {mm(z[k, L.EE_POS])}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--explain", default=None, metavar="NPZ", help="print the tables of a saved --out file, and its "
@@ -220,12 +267,14 @@ def main(argv=None):
         if "trace_z" in r:
             explain_hang(r)
             explain_unhang_trace(r)
+            explain_recoveries(r)
         return None
     r = collect(a.policy, a.workspaces, a.steps, a.chunk, a.seed, a.trace)
     summarize(r)
     if a.trace:
         explain_hang(r)
         explain_unhang_trace(r)
+        explain_recoveries(r)
     np.savez_compressed(a.out, **r)
     print("wrote", a.out)
 

@@ -197,3 +197,34 @@ def test_loop_failures_trace_explainers(capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "failed unhangs, step by step: 1"
     assert out[1].endswith("waypoints 0:10 5:50")
+
+
+def test_loop_failures_explains_unstable_and_unreachable_recoveries(capsys):
+    """The recoveries' reader of ``--trace``: the step from which an unstable workspace's scene stopped changing,
+    and the step at which an object left the reachable box. One workspace, two episodes of 5 steps."""
+    lf = _load("loop_failures")
+    capsys.readouterr()
+    T = 10
+    rng = np.random.default_rng(1)
+    z = np.zeros((T, 1, L.Z_SIZE), np.float32)
+    z[:, 0, L.CUBE_A_QUAT] = z[:, 0, L.CUBE_B_QUAT] = z[:, 0, L.MUG_QUAT] = (1.0, 0.0, 0.0, 0.0)
+    z[:, 0, L.CUBE_A_POS] = (0.4, 0.0, 0.025)
+    z[:, 0, L.CUBE_B_POS] = (0.45, 0.05, 0.025)
+    z[:, 0, L.MUG_POS] = (0.4, 0.1, 0.045)
+    z[:3, 0, L.EE_POS] = rng.uniform(0.3, 0.4, (3, 3))  # the first episode moves for 3 steps, then is frozen
+    z[3:5, 0] = z[2, 0]
+    z[5:, 0, L.EE_POS] = (0.4, 0.0, 0.2)
+    z[8:, 0, L.CUBE_B_POS] = (0.45, 0.5, 0.025)  # the second: cube b thrown past y = 0.42 at its step 3
+    wp = np.asarray([0, 1, 1, 1, 1, 0, 0, 3, 3, 3], np.int32)[:, None]
+    r = {"task": np.asarray([0, 2]), "success": np.asarray([False, False]), "prev_task": np.asarray([-1, 0]),
+         "workspace": np.asarray([0, 0]), "step": np.asarray([4, 9]), "length": np.asarray([5, 5]),
+         "intervention": np.asarray([True, True]), "category": np.asarray([3, 2]),
+         "trace_z": z, "trace_action": np.zeros((T, 1, 8), np.float32), "trace_wp": wp}
+    lf.explain_recoveries(r)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "recoveries for an object out of reach or unstable physics, step by step: 2"
+    assert out[1] == "  episode 0: cube_into_bowl after a fresh layout, unstable physics; waypoints 0:1 1:4"
+    assert out[2].startswith("    frozen from episode step 2 (waypoint 1)")
+    assert out[6] == "  episode 1: stack after cube_into_bowl, outside reachable workspace; waypoints 0:2 3:3"
+    assert out[7].startswith("    cube b left the box at episode step 3 (waypoint 3)")
+    assert "at (450, 500, 25) mm moving 450 mm per step" in out[7]
