@@ -170,10 +170,10 @@ def explain_hang(r: dict, moved_mm: float = 5.0) -> None:
             push = R0.T @ (z[j, L.MUG_POS] - m0) * 1000
             v = np.linalg.norm(z[j, L.EE_POS] - z[max(j - 1, 0), L.EE_POS]) * 1000
             cmd = R0.T @ (ta[t[j], w, :3] - m0) * 1000
-            print(f"    step {j:3d} wp {int(twp[t[j], w]):2d}: site - mug ({rel[0]:6.1f}, {rel[1]:6.1f}, {rel[2]:6.1f}) "
-                  f"mm, command ({cmd[0]:6.1f}, {cmd[1]:6.1f}, {cmd[2]:6.1f}), speed {v:4.1f} mm/step, grip "
-                  f"{ta[t[j], w, 7]:.1f}, opening {z[j, L.GRIPPER_OPENING]:.3f}, mug moved ({push[0]:5.1f}, "
-                  f"{push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
+            print(f"    step {j:3d} wp {int(twp[t[j], w]):2d}: site - mug ({rel[0]:6.1f}, {rel[1]:6.1f}, "
+                  f"{rel[2]:6.1f}) mm, command ({cmd[0]:6.1f}, {cmd[1]:6.1f}, {cmd[2]:6.1f}), speed {v:4.1f} "
+                  f"mm/step, grip {ta[t[j], w, 7]:.1f}, opening {z[j, L.GRIPPER_OPENING]:.3f}, mug moved "
+                  f"({push[0]:5.1f}, {push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
 
 
 def _timeline(wp, give_up: int = ExpertConfig().max_wp_steps) -> str:
@@ -257,7 +257,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
     p.add_argument("--trace", action="store_true", help="keep every step of every workspace in the file (about "
-                   "0.3 kB per workspace-step before compression) and explain the hangs that knocked the mug over from it")
+                   "0.3 kB per workspace-step before compression) and explain from it the hangs that knocked the mug "
+                   "over, the failed unhangs and the recoveries for unstable physics or objects out of reach")
     a = p.parse_args(argv)
     if a.explain:
         d = np.load(a.explain)

@@ -429,11 +429,11 @@ def _plan_hang(cfg, z, st):
     ]
     hold = [cfg.settle_steps, cfg.hang_turn_steps, 3, cfg.grip_steps, 0, 0, 0, 3, 2, 2, 3, cfg.grip_steps, 0]
     tol = [0.004, 0.004, 0.004, 1.0, 0.01, 0.02, 0.015, 0.004, 0.004, 0.004, 0.004, 1.0, 0.02]
-    # the final descent onto the mug is ``slow``: commanded in one 5 cm step, the arm's path curved 1-5 cm along the
+    # the final descent onto the mug is ``slow``: commanded in one 5 cm step, the arm's path curved ~1 cm along the
     # fingers' closing direction on the way down, a pad came down on the rim and pushed the mug over (the plan,
-    # following the mug, then chased it). Moved 5 mm at a time the path stays straight. In the loop on CPU, hangs
-    # that left the mug neither upright nor hanging: 10 in 560 before, 6 in 293 with this alone (most of them hands
-    # still turning), 0 in 293 with ``hang_turn_steps`` too (experiments/RESULTS.md)
+    # following the mug, then chased it) or sat on its top. Moved 5 mm at a time the path stays straight. In the
+    # loop on CPU, hangs that left the mug neither upright nor hanging: 10 in 560 before, 6 in 293 with this alone
+    # (most of them hands still turning), 0 in 293 with ``hang_turn_steps`` too (experiments/RESULTS.md)
     return _pad(wps, hold, tol, slow=(2,))
 
 
@@ -495,7 +495,8 @@ def _plan_unhang(cfg, z, st):
     # its axis, and a hand still moving from the last segment hit it or closed off its centre of mass. The descent
     # from the approach to the grasp (11 cm along the mug's axis) is ``slow``: commanded in one step, the path
     # curved ~1 cm along the fingers even from rest, a pad hit the mug's top and swung it round the branch (in
-    # the loop, unhangs succeeded 82-85 % of the time before, 97-99 % after; experiments/RESULTS.md)
+    # the loop on CPU, unhangs succeeded 82-85 % of the time in three runs before, 93-99 % in four after;
+    # experiments/RESULTS.md)
     return _pad(wps, hold, tol, still=(1, 2), slow=(2,))
 
 
