@@ -3,9 +3,11 @@
     python experiments/loop_failures.py --workspaces 16 --steps 3000 --out loop_failures.npz
     python experiments/loop_failures.py --explain loop_failures.npz   # the tables again, and the failed unhangs
     python experiments/loop_failures.py --workspaces 32 --steps 6000 --seed 3 --trace --out lf.npz
-        # also every step of every workspace (~15 MB for this size): each hang that knocked the mug over, step by
-        # step in the mug's frame, each failed unhang's waypoints (how long each took, which were given up), and
-        # each recovery for unstable physics or an object out of reach (when and on which waypoint)
+        # also every step of every workspace (~15 MB for this size): each failed hang's waypoints and how far its
+        # fingers were off the grasp as it came down, each hang that knocked the mug over step by step in the mug's
+        # frame, each failed unhang's waypoints (how long each took, which were given up), and each recovery for
+        # unstable physics or an object out of reach (when and on which waypoint)
+    python experiments/loop_failures.py --explain lf.npz --episode 7   # one episode of a --trace file, step by step
 
 Runs FIND's loop (shared curriculum, K = 20) with the scripted expert (``--policy expert``, the default) or the
 default base policy, like experiments/reset_free.py, and keeps for every ended episode: the task, the oracle's
@@ -30,7 +32,7 @@ from findjax.policy.base import Imperfection, make_base_policy
 from findjax.policy.scripted import ExpertConfig
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
-from findjax.sim.workspace import Workspace
+from findjax.sim.workspace import Thresholds, Workspace
 from findjax.tasks import NAMES
 
 
@@ -44,23 +46,21 @@ def collect(which: str, W: int, steps: int, chunk: int, seed: int, trace: bool =
     def run_chunk(st, key):
         def body(s, k):
             z_pre = s.z_pre
-            task, ep_t = s.task, s.ep_t
-            ex = s.policy.expert if hasattr(s.policy, "expert") else s.policy
-            wp = ex.idx
-            hand = jax.vmap(ws.ee_pose)(s.sim)[1]
+            if trace:  # before the step: the expert's waypoint index and the hand's orientation
+                ex = s.policy.expert if hasattr(s.policy, "expert") else s.policy
+                extra = (ex.idx, jax.vmap(ws.ee_pose)(s.sim)[1])
             s, ev, (z, _, action, _) = step(s, k, params)
             out = (ev.ended, ev.task, ev.success, ev.intervention, ev.category, ev.ep_len, z_pre, z)
-            # --trace: every step of every workspace (the scene before the step, the executed action, the task,
-            # the step within the episode, the expert's waypoint index and the hand's orientation)
-            return s, out + ((z, action, task, ep_t, wp, hand) if trace else ())
+            # --trace: every step of every workspace (the scene before the step, the executed action, the expert's
+            # waypoint index and the hand's orientation)
+            return s, out + ((z, action) + extra if trace else ())
         return jax.lax.scan(body, st, jax.random.split(key, chunk))
 
     key = jax.random.PRNGKey(seed)
     st = jax.jit(lambda k: init(k, params))(jax.random.fold_in(key, 0))
     out = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "category", "length", "z_pre",
                            "z_end")}
-    tr = {k: [] for k in ("trace_z", "trace_action", "trace_task", "trace_t", "trace_wp",
-                                                "trace_hand_quat")} if trace else {}
+    tr = {k: [] for k in ("trace_z", "trace_action", "trace_wp", "trace_hand_quat")} if trace else {}
     for n in range(-(-steps // chunk)):
         t0 = time.perf_counter()
         st, res = jax.device_get(run_chunk(st, jax.random.fold_in(key, n + 1)))
@@ -112,9 +112,7 @@ def summarize(r: dict) -> None:
     # the episodes that knocked the mug over: it started upright on a support or hanging and ended neither (upright:
     # within 20 deg of vertical, Thresholds.upright_cos; hanging: its centre above Thresholds.hang_min_z)
     if "z_pre" in r and "z_end" in r:
-        ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12)
-              for zz in (r["z_pre"], r["z_end"])]
-        over = ok[0] & ~ok[1]
+        over = _knocked_over(r)
         by = ", ".join(f"{NAMES[t]} {int(np.sum(over & (r['task'] == t)))}" for t in range(8)
                        if np.any(over & (r["task"] == t)))
         print(f"episodes that left the mug neither upright nor hanging: {int(over.sum())}" + (f" ({by})" if by else ""))
@@ -122,6 +120,32 @@ def summarize(r: dict) -> None:
 
 def _tilt_deg(q):
     return np.degrees(np.asarray(rot.tilt(np.asarray(q, np.float32))))
+
+
+def _knocked_over(r: dict) -> np.ndarray:
+    """[episodes] the mug started upright or hanging and ended neither (upright: within 20 deg of vertical,
+    ``Thresholds.upright_cos``; hanging: its centre above 0.12 m)."""
+    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
+    return ok[0] & ~ok[1]
+
+
+def _episode(r: dict, i: int):
+    """(workspace, [steps] trace indices) of episode ``i`` of a ``--trace`` record."""
+    end, n = int(r["step"][i]), int(r["length"][i])
+    return int(r["workspace"][i]), np.arange(end - n + 1, end + 1)
+
+
+def _mm(v) -> str:
+    return "(" + ", ".join(f"{x * 1000:.0f}" for x in v) + ")"
+
+
+def _misalignment_deg(hand_quat, mug_quat):
+    """Angle (deg, 0-90) between the fingers' closing axis (the hand's y) and the mug grasp's (the mug's x, level):
+    the pads clear the mug's 6 cm body when it is small, and land on its rim near 45 deg."""
+    closing = np.asarray(rot.to_mat(np.asarray(hand_quat, np.float32)))[:, 1]
+    mx = np.asarray(rot.to_mat(np.asarray(mug_quat, np.float32)))[:, 0]
+    a = np.degrees(np.arctan2(closing[1], closing[0]) - np.arctan2(mx[1], mx[0])) % 180.0
+    return min(a, 180.0 - a)
 
 
 def explain_unhang(r: dict, near_deg: float = 15.0) -> None:
@@ -142,38 +166,69 @@ def explain_unhang(r: dict, near_deg: float = 15.0) -> None:
     print(f"  on the tree at the end: {int(on_tree.sum())} of {len(fail)}; started >= {near_deg:.0f} deg from the "
           f"settled tilt: {int(far.sum())} (tilt {tilt0[far].min() if far.any() else float('nan'):.0f}-"
           f"{tilt0[far].max() if far.any() else float('nan'):.0f} deg), within: {int((~far).sum())}")
+    every = np.flatnonzero(r["task"] == NAMES.index("unhang_mug"))
+    away = np.abs(_tilt_deg(r["z_pre"][every][:, L.MUG_QUAT]) - settled) >= near_deg
+    won = r["success"][every]
+    print(f"  every unhang: {int(won[away].sum())} of {int(away.sum())} succeeded from >= {near_deg:.0f} deg off "
+          f"the settled tilt, {int(won[~away].sum())} of {int((~away).sum())} from within")
 
 
 def explain_hang(r: dict, moved_mm: float = 5.0) -> None:
-    """With ``--trace``: the hangs that knocked the mug over, step by step. For each, the waypoint during which the
-    mug first moved ``moved_mm`` from where it stood, and then, in the mug's frame at the episode's start (x: the
-    fingers' closing direction of the grasp, y: towards the handle), the gripper site relative to the mug, the
-    site's speed and the commanded grip, and which way the mug was pushed."""
+    """With ``--trace``: every failed hang, one line each: its waypoints and, where the trace has the hand's
+    orientation, the fingers' misalignment with the grasp (``_misalignment_deg``) as the final descent began
+    (waypoint 2). Then the hangs that knocked the mug over, step by step: the waypoint during which the mug first
+    moved ``moved_mm`` from where it stood, and around it, in the mug's frame at the episode's start (x: the fingers'
+    closing direction of the grasp, y: towards the handle), the gripper site relative to the mug, the command, the
+    site's speed, the grip, the fingers' misalignment, and which way the mug was pushed."""
     hang = NAMES.index("hang_mug")
-    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
-    over = np.flatnonzero((r["task"] == hang) & ok[0] & ~ok[1])
-    print(f"hangs that left the mug neither upright nor hanging: {len(over)}")
     tz, ta, twp = r["trace_z"], r["trace_action"], r["trace_wp"]
+    th = r.get("trace_hand_quat")
+    fail = np.flatnonzero((r["task"] == hang) & ~r["success"])
+    print(f"failed hangs: {len(fail)}")
+    for i in fail:
+        w, t = _episode(r, i)
+        wp = twp[t, w]
+        descent = np.flatnonzero(wp == 2)
+        mis = ("" if th is None or not len(descent) else
+               f"; fingers {_misalignment_deg(th[t[descent[0]], w], tz[t[0], w, L.MUG_QUAT]):.0f} deg off the "
+               f"grasp as the final descent began")
+        prev = "a fresh layout" if r["prev_task"][i] < 0 else NAMES[r["prev_task"][i]]
+        print(f"  episode {i}: after {prev}, mug at {_mm(tz[t[0], w, L.MUG_POS])} mm{mis}; waypoints {_timeline(wp)}")
+    over = np.flatnonzero((r["task"] == hang) & _knocked_over(r))
+    print(f"hangs that left the mug neither upright nor hanging: {len(over)}")
     for i in over:
-        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
-        t = np.arange(end - n + 1, end + 1)
+        w, t = _episode(r, i)
         z = tz[t, w]
-        m0, q0 = z[0, L.MUG_POS], z[0, L.MUG_QUAT]
-        R0 = np.asarray(rot.to_mat(np.asarray(q0, np.float32)))
-        d = np.linalg.norm(z[:, L.MUG_POS] - m0, axis=-1)
-        k = int(np.argmax(d > moved_mm / 1000)) if (d > moved_mm / 1000).any() else n - 1
+        d = np.linalg.norm(z[:, L.MUG_POS] - z[0, L.MUG_POS], axis=-1)
+        k = int(np.argmax(d > moved_mm / 1000)) if (d > moved_mm / 1000).any() else len(t) - 1
         print(f"  episode {i} (workspace {w}, steps {t[0]}-{t[-1]}, after "
               f"{'a fresh layout' if r['prev_task'][i] < 0 else NAMES[r['prev_task'][i]]}): mug moved "
               f"{moved_mm:.0f} mm at episode step {k}, waypoint {int(twp[t[k], w])}")
-        for j in range(max(0, k - 6), min(n, k + 4)):
-            rel = R0.T @ (z[j, L.EE_POS] - m0) * 1000
-            push = R0.T @ (z[j, L.MUG_POS] - m0) * 1000
-            v = np.linalg.norm(z[j, L.EE_POS] - z[max(j - 1, 0), L.EE_POS]) * 1000
-            cmd = R0.T @ (ta[t[j], w, :3] - m0) * 1000
-            print(f"    step {j:3d} wp {int(twp[t[j], w]):2d}: site - mug ({rel[0]:6.1f}, {rel[1]:6.1f}, "
-                  f"{rel[2]:6.1f}) mm, command ({cmd[0]:6.1f}, {cmd[1]:6.1f}, {cmd[2]:6.1f}), speed {v:4.1f} "
-                  f"mm/step, grip {ta[t[j], w, 7]:.1f}, opening {z[j, L.GRIPPER_OPENING]:.3f}, mug moved "
-                  f"({push[0]:5.1f}, {push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
+        print_steps(r, i, max(0, k - 6), k + 4)
+
+
+def print_steps(r: dict, i: int, first: int = 0, last: int | None = None) -> None:
+    """Episode ``i`` of a ``--trace`` record, steps ``first`` to ``last`` (exclusive; default: to its end), one line
+    each, in the mug's frame at the episode's start (x: the fingers' closing direction of a mug grasp, y: towards the
+    handle): the gripper site relative to the mug, the command, the site's speed, the grip, the gripper opening,
+    the fingers' misalignment with the mug grasp (where the trace has the hand's orientation), where the mug has
+    moved to and its tilt."""
+    tz, ta, twp = r["trace_z"], r["trace_action"], r["trace_wp"]
+    th = r.get("trace_hand_quat")
+    w, t = _episode(r, i)
+    z = tz[t, w]
+    m0, q0 = z[0, L.MUG_POS], z[0, L.MUG_QUAT]
+    R0 = np.asarray(rot.to_mat(np.asarray(q0, np.float32)))
+    for j in range(first, min(len(t), len(t) if last is None else last)):
+        rel = R0.T @ (z[j, L.EE_POS] - m0) * 1000
+        push = R0.T @ (z[j, L.MUG_POS] - m0) * 1000
+        v = np.linalg.norm(z[j, L.EE_POS] - z[max(j - 1, 0), L.EE_POS]) * 1000
+        cmd = R0.T @ (ta[t[j], w, :3] - m0) * 1000
+        mis = "" if th is None else f", fingers {_misalignment_deg(th[t[j], w], q0):4.1f} deg off"
+        print(f"    step {j:3d} wp {int(twp[t[j], w]):2d}: site - mug ({rel[0]:6.1f}, {rel[1]:6.1f}, "
+              f"{rel[2]:6.1f}) mm, command ({cmd[0]:6.1f}, {cmd[1]:6.1f}, {cmd[2]:6.1f}), speed {v:4.1f} "
+              f"mm/step, grip {ta[t[j], w, 7]:.1f}, opening {z[j, L.GRIPPER_OPENING]:.3f}{mis}, mug moved "
+              f"({push[0]:5.1f}, {push[1]:5.1f}, {push[2]:5.1f}) mm, tilt {_tilt_deg(z[j, L.MUG_QUAT]):4.1f} deg")
 
 
 def _timeline(wp, give_up: int = ExpertConfig().max_wp_steps) -> str:
@@ -191,13 +246,11 @@ def explain_unhang_trace(r: dict) -> None:
     print(f"failed unhangs, step by step: {len(fail)}")
     tz, twp = r["trace_z"], r["trace_wp"]
     for i in fail:
-        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
-        t = np.arange(end - n + 1, end + 1)
+        w, t = _episode(r, i)
         z0, z1 = tz[t[0], w], tz[t[-1], w]
-        f = lambda v: "(" + ", ".join(f"{x * 1000:.0f}" for x in v) + ")"  # noqa: E731
-        print(f"  episode {i}: mug {f(z0[L.MUG_POS])} mm tilt {_tilt_deg(z0[L.MUG_QUAT]):.0f} -> {f(z1[L.MUG_POS])} "
-              f"tilt {_tilt_deg(z1[L.MUG_QUAT]):.0f}; site at the start {f(z0[L.EE_POS])}; waypoints "
-              f"{_timeline(twp[t, w])}")
+        print(f"  episode {i}: mug {_mm(z0[L.MUG_POS])} mm tilt {_tilt_deg(z0[L.MUG_QUAT]):.0f} -> "
+              f"{_mm(z1[L.MUG_POS])} tilt {_tilt_deg(z1[L.MUG_QUAT]):.0f}; site at the start {_mm(z0[L.EE_POS])}; "
+              f"waypoints {_timeline(twp[t, w])}")
 
 
 def explain_recoveries(r: dict) -> None:
@@ -206,19 +259,16 @@ def explain_recoveries(r: dict) -> None:
     good state once the physics blew up) with the waypoint, the grip and every object there and 3 steps before.
     Outside reach: which object left the box (``Thresholds.reach_lo`` / ``reach_hi``, or the table), when, on which
     waypoint, and how fast it was moving."""
-    from findjax.sim.workspace import Thresholds
-
     th = Thresholds()
     lo, hi = np.asarray(th.reach_lo), np.asarray(th.reach_hi)
     objs = (("cube a", L.CUBE_A_POS, L.CUBE_A_QUAT), ("cube b", L.CUBE_B_POS, L.CUBE_B_QUAT),
             ("mug", L.MUG_POS, L.MUG_QUAT))
     tz, twp, ta = r["trace_z"], r["trace_wp"], r["trace_action"]
-    mm = lambda v: "(" + ", ".join(f"{x * 1000:.0f}" for x in v) + ")"  # noqa: E731
     sel = np.flatnonzero(r["intervention"] & np.isin(r["category"], (2, 3)))
     print(f"recoveries for an object out of reach or unstable physics, step by step: {len(sel)}")
     for i in sel:
-        w, end, n = int(r["workspace"][i]), int(r["step"][i]), int(r["length"][i])
-        t = np.arange(end - n + 1, end + 1)
+        w, t = _episode(r, i)
+        n = len(t)
         z, wp = tz[t, w], twp[t, w]
         prev = "a fresh layout" if r["prev_task"][i] < 0 else NAMES[r["prev_task"][i]]
         print(f"  episode {i}: {NAMES[r['task'][i]]} after {prev}, {CATEGORIES[r['category'][i]]}; waypoints "
@@ -229,11 +279,11 @@ def explain_recoveries(r: dict) -> None:
             while k > 0 and same[k - 1]:
                 k -= 1
             print(f"    frozen from episode step {k} (waypoint {int(wp[k])}), grip {ta[t[k], w, 7]:.1f}, opening "
-                  f"{z[k, L.GRIPPER_OPENING] * 1000:.0f} mm, site {mm(z[k, L.EE_POS])}")
+                  f"{z[k, L.GRIPPER_OPENING] * 1000:.0f} mm, site {_mm(z[k, L.EE_POS])}")
             for name, p, q in objs:
                 j = max(k - 3, 0)
-                print(f"      {name}: {mm(z[k, p])} mm, tilt {_tilt_deg(z[k, q]):.0f} deg; 3 steps before "
-                      f"{mm(z[j, p])}, tilt {_tilt_deg(z[j, q]):.0f}")
+                print(f"      {name}: {_mm(z[k, p])} mm, tilt {_tilt_deg(z[k, q]):.0f} deg; 3 steps before "
+                      f"{_mm(z[j, p])}, tilt {_tilt_deg(z[j, q]):.0f}")
         else:
             for name, p, _ in objs:
                 pos = z[:, p]
@@ -242,8 +292,8 @@ def explain_recoveries(r: dict) -> None:
                     k = int(np.argmax(out))
                     v = np.linalg.norm(pos[k] - pos[max(k - 1, 0)]) * 1000
                     print(f"    {name} left the box at episode step {k} (waypoint {int(wp[k])}), grip "
-                          f"{ta[t[k], w, 7]:.1f}, at {mm(pos[k])} mm moving {v:.0f} mm per step; it started at "
-                          f"{mm(pos[0])}, the site was at {mm(z[k, L.EE_POS])}")
+                          f"{ta[t[k], w, 7]:.1f}, at {_mm(pos[k])} mm moving {v:.0f} mm per step; it started at "
+                          f"{_mm(pos[0])}, the site was at {_mm(z[k, L.EE_POS])}")
 
 
 def main(argv=None):
@@ -256,6 +306,8 @@ def main(argv=None):
     p.add_argument("--chunk", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "loop_failures.npz"))
+    p.add_argument("--episode", type=int, default=None, metavar="I", help="with --explain of a --trace file: "
+                   "print episode I step by step instead of the tables")
     p.add_argument("--trace", action="store_true", help="keep every step of every workspace in the file (about "
                    "0.3 kB per workspace-step before compression) and explain from it the hangs that knocked the mug "
                    "over, the failed unhangs and the recoveries for unstable physics or objects out of reach")
@@ -263,6 +315,11 @@ def main(argv=None):
     if a.explain:
         d = np.load(a.explain)
         r = {k: d[k] for k in d}
+        if a.episode is not None:
+            w, t = _episode(r, a.episode)
+            print(f"episode {a.episode}: {NAMES[r['task'][a.episode]]}, workspace {w}, steps {t[0]}-{t[-1]}, "
+                  f"{'success' if r['success'][a.episode] else 'failure'}")
+            return print_steps(r, a.episode)
         summarize(r)
         explain_unhang(r)
         if "trace_z" in r:

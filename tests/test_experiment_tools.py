@@ -76,8 +76,9 @@ def test_loop_failures_explain_counts_twisted_mugs(capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("failed unhangs: 3;")
     assert "after unhang_mug" in out[2] and "ended on the tree" in out[2]
-    assert out[-1].startswith("  on the tree at the end: 3 of 3; started >= 15 deg from the settled tilt: 1")
-    assert "within: 2" in out[-1]
+    assert out[-2].startswith("  on the tree at the end: 3 of 3; started >= 15 deg from the settled tilt: 1")
+    assert "within: 2" in out[-2]
+    assert out[-1] == "  every unhang: 0 of 1 succeeded from >= 15 deg off the settled tilt, 0 of 2 from within"
 
 
 def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
@@ -187,12 +188,18 @@ def test_loop_failures_trace_explainers(capsys):
     r = {"task": np.asarray([NAMES.index("hang_mug"), NAMES.index("unhang_mug")]),
          "success": np.asarray([False, False]), "prev_task": np.asarray([-1, 6]), "workspace": np.asarray([0, 0]),
          "step": np.asarray([9, 69]), "length": np.asarray([10, 60]), "z_pre": z[[0, 10], 0], "z_end": z_end,
-         "trace_z": z, "trace_action": np.zeros((T, 1, 8), np.float32), "trace_wp": wp}
+         "trace_z": z, "trace_action": np.zeros((T, 1, 8), np.float32), "trace_wp": wp,
+         # the hand turned 60 deg about z from its identity: its y (the closing axis) 30 deg off the mug's x
+         "trace_hand_quat": np.tile(np.asarray(rot.yaw(np.radians(-60.0)), np.float32), (T, 1, 1))}
     lf.explain_hang(r)
     out = capsys.readouterr().out.splitlines()
-    assert out[0] == "hangs that left the mug neither upright nor hanging: 1"
-    assert "mug moved 5 mm at episode step 6, waypoint 2" in out[1]
-    assert out[2].startswith("    step   0 wp  0: site - mug ( -10.0,    0.0,   55.0) mm")
+    assert out[0] == "failed hangs: 1"
+    assert out[1] == ("  episode 0: after a fresh layout, mug at (400, 0, 45) mm; fingers 30 deg off the grasp as the "
+                      "final descent began; waypoints 0:4 2:6")
+    assert out[2] == "hangs that left the mug neither upright nor hanging: 1"
+    assert "mug moved 5 mm at episode step 6, waypoint 2" in out[3]
+    assert out[4].startswith("    step   0 wp  0: site - mug ( -10.0,    0.0,   55.0) mm")
+    assert "fingers 30.0 deg off" in out[4]
     lf.explain_unhang_trace(r)
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "failed unhangs, step by step: 1"

@@ -81,7 +81,7 @@ class ExpertConfig(NamedTuple):
     settle_steps: int = 12
     # the hang's wait 5 cm above the mug before its final descent, counted from leaving the point 10 cm above: the
     # hang grasp has one yaw (the mug's handle must end towards +y), so the hand may have to turn by up to 180 deg,
-    # and in the loop it turned at 2.5-3.5 deg per control step (the joint step limit and the servos' lag). A hand
+    # and in the loop it turned at 1-5.5 deg per control step (the joint step limit and the servos' lag). A hand
     # still turning as it came down put a pad on the rim and pushed the mug over: in the loop, after a cube task
     # had left the hand at a cube's yaw, hangs succeeded 70-94 % of the time (experiments/RESULTS.md)
     hang_turn_steps: int = 30
