@@ -194,6 +194,22 @@ def test_target_is_min_over_two_distinct_heads(fx):
     np.testing.assert_allclose(y, batch.reward, atol=1e-6)
 
 
+def test_draw_heads_is_uniform_without_replacement():
+    """REDQ's subset: m distinct heads, every ordered m-subset equally likely; m = n gives a permutation."""
+    pairs = np.asarray(jax.jit(jax.vmap(lambda k: redq.draw_heads(k, 10, 2)))(
+        jax.random.split(jax.random.PRNGKey(0), 18000)))
+    assert np.all(pairs[:, 0] != pairs[:, 1]) and pairs.min() >= 0 and pairs.max() <= 9
+    counts = np.bincount(pairs[:, 0] * 10 + pairs[:, 1], minlength=100).reshape(10, 10)
+    assert np.all(np.diag(counts) == 0)
+    off = counts[~np.eye(10, dtype=bool)]  # 90 ordered pairs, 200 expected each (sd ~14)
+    assert off.min() > 140 and off.max() < 260, (off.min(), off.max())
+    perms = np.asarray(jax.jit(jax.vmap(lambda k: redq.draw_heads(k, 4, 4)))(
+        jax.random.split(jax.random.PRNGKey(1), 4800)))
+    assert np.all(np.sort(perms, axis=1) == np.arange(4))
+    _, n = np.unique(perms, axis=0, return_counts=True)
+    assert len(n) == 24 and n.min() > 140 and n.max() < 260, n  # 200 expected each
+
+
 def _train_100(fx, seed, hp, data):
     state = fx.init(jax.random.PRNGKey(seed), hp)
     return train(fx, state, data, data, jax.random.PRNGKey(seed + 1), hp, 10)[0]  # 10 calls x utd 10

@@ -119,6 +119,17 @@ class Learner(NamedTuple):
     actor_step: Callable[..., tuple]          # (state, batch, key, hparams) -> (state, metrics)
 
 
+def draw_heads(key: jax.Array, n: int, m: int) -> jax.Array:
+    """``m`` distinct indices of ``range(n)``, every subset (in every order) equally likely: the first ``m`` of a
+    random permutation, found by ranking ``n`` random words (ties broken by index) instead of sorting them. On a
+    GPU ``jax.random.permutation`` is a sort kernel in every critic step; the ranks are one small fusion."""
+    bits = jax.random.bits(key, (n,), jnp.uint32)
+    i = jnp.arange(n)
+    before = (bits[None, :] < bits[:, None]) | ((bits[None, :] == bits[:, None]) & (i[None, :] < i[:, None]))
+    rank = jnp.sum(before, axis=1)  # a permutation of range(n)
+    return jnp.sum(jnp.where(rank[None, :] == jnp.arange(m)[:, None], i[None, :], 0), axis=1)
+
+
 def polyak(target: Params, online: Params, tau) -> Params:
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
@@ -211,7 +222,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         u_next, logp_next = _sample_batch(p.actor, x_next, batch.next_base_action, k_pi)
         a_next = combine(batch.next_base_action, u_next, hp.residual_scale)
         xt_next = features(t.encoder, t.lang, batch.next_obs, batch.next_proprio, batch.task, k_aug)
-        heads = jax.random.permutation(k_sub, N)[:M]  # M of N without replacement
+        heads = draw_heads(k_sub, N, M)  # M of N without replacement
         q_next = jnp.min(critic_net.apply(networks.subset_heads(t.critic, heads), xt_next, a_next), axis=0)
         if cfg.backup_entropy:
             q_next = q_next - jnp.exp(state.log_temp) * logp_next
@@ -345,4 +356,4 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
 
 
 __all__ = ["ActionSpace", "CriticGroup", "Hparams", "Learner", "LearnerConfig", "LearnerParams", "LearnerState",
-           "combine_actions", "default_hparams", "gate_select", "make_learner", "polyak"]
+           "combine_actions", "default_hparams", "draw_heads", "gate_select", "make_learner", "polyak"]
