@@ -60,6 +60,9 @@ UNHANG_MAX_TURN = 0.26  # rad (15 deg): the grasp follows the mug's start orient
 UNHANG_CLEAR_Z = 0.33  # gripper-site height over the approach point before coming down to it (the post ends at 0.32)
 SERVO_TRUST = 0.02  # metres
 STACK_DZ = 0.057  # gripper site above the lower cube's centre at release (resting cube centres: 0.050)
+# gripper site at a cube's release on the table (a resting cube's centre: 0.025): 7 mm over the resting height, as
+# STACK_DZ; at 0.027 a held cube hanging tilted 2-5 mm below the site was pressed into the table
+TABLE_PLACE_Z = 0.032
 # a finger pad of the open hand (box 18 mm wide, 16 mm thick along the closing direction): its centre PAD_REACH
 # from the hand's axis, PAD_HALF its half thickness
 PAD_REACH, PAD_HALF = 0.048, 0.008
@@ -298,7 +301,7 @@ def _plan_into_bowl(cfg, z, st):
 def _plan_out_of_bowl(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat, st.grasp_turn)
-    place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
+    place = jnp.concatenate([st.place_xy, jnp.asarray([TABLE_PLACE_Z], z.dtype)])
     return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0))
 
 
@@ -318,7 +321,7 @@ def _plan_stack(cfg, z, st):
 def _plan_unstack(cfg, z, st):
     pos, quat, other = _cube(z, st.obj)
     q = cube_grasp_quat(quat, st.grasp_turn)
-    place = jnp.concatenate([st.place_xy, jnp.asarray([0.027], z.dtype)])
+    place = jnp.concatenate([st.place_xy, jnp.asarray([TABLE_PLACE_Z], z.dtype)])
     return _pad(*_pick_and_place(cfg, pos, q, place, st.obj_p0))
 
 
