@@ -122,7 +122,8 @@ class Learner(NamedTuple):
 def draw_heads(key: jax.Array, n: int, m: int) -> jax.Array:
     """``m`` distinct indices of ``range(n)``, every subset (in every order) equally likely: the first ``m`` of a
     random permutation, found by ranking ``n`` random words (ties broken by index) instead of sorting them. On a
-    GPU ``jax.random.permutation`` is a sort kernel in every critic step; the ranks are one small fusion."""
+    GPU ``jax.random.permutation`` is a sort kernel in every critic step; the ranks are a compare and a sum over an
+    ``[n, n]`` array, which XLA fuses with their neighbours."""
     bits = jax.random.bits(key, (n,), jnp.uint32)
     i = jnp.arange(n)
     before = (bits[None, :] < bits[:, None]) | ((bits[None, :] == bits[:, None]) & (i[None, :] < i[:, None]))
