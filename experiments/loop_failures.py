@@ -109,8 +109,7 @@ def summarize(r: dict) -> None:
                 after = ", ".join(f"{NAMES[t]} {int(np.sum(m & (r['task'] == t)))}" for t in range(8)
                                   if np.any(m & (r["task"] == t)))
                 print(f"  {name}: {int(m.sum())} ({m.sum() / max(n, 1):.2%}); after {after}")
-    # the episodes that knocked the mug over: it started upright on a support or hanging and ended neither (upright:
-    # within 20 deg of vertical, Thresholds.upright_cos; hanging: its centre above Thresholds.hang_min_z)
+    # the episodes that knocked the mug over (_knocked_over)
     if "z_pre" in r and "z_end" in r:
         over = _knocked_over(r)
         by = ", ".join(f"{NAMES[t]} {int(np.sum(over & (r['task'] == t)))}" for t in range(8)
@@ -123,9 +122,13 @@ def _tilt_deg(q):
 
 
 def _knocked_over(r: dict) -> np.ndarray:
-    """[episodes] the mug started upright or hanging and ended neither (upright: within 20 deg of vertical,
-    ``Thresholds.upright_cos``; hanging: its centre above 0.12 m)."""
-    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < 20.0) | (zz[:, L.MUG_POS][:, 2] > 0.12) for zz in (r["z_pre"], r["z_end"])]
+    """[episodes] the mug started upright or hanging and ended neither, by the workspace's thresholds (upright: its
+    axis within ``Thresholds.upright_cos`` of vertical; hanging, roughly: its centre above
+    ``Thresholds.hang_min_z``)."""
+    th = Thresholds()
+    up_deg = float(np.degrees(np.arccos(th.upright_cos)))
+    ok = [(_tilt_deg(zz[:, L.MUG_QUAT]) < up_deg) | (zz[:, L.MUG_POS][:, 2] > th.hang_min_z)
+          for zz in (r["z_pre"], r["z_end"])]
     return ok[0] & ~ok[1]
 
 
@@ -264,7 +267,8 @@ def explain_recoveries(r: dict) -> None:
     objs = (("cube a", L.CUBE_A_POS, L.CUBE_A_QUAT), ("cube b", L.CUBE_B_POS, L.CUBE_B_QUAT),
             ("mug", L.MUG_POS, L.MUG_QUAT))
     tz, twp, ta = r["trace_z"], r["trace_wp"], r["trace_action"]
-    sel = np.flatnonzero(r["intervention"] & np.isin(r["category"], (2, 3)))
+    reach, unstable = CATEGORIES.index("outside reachable workspace"), CATEGORIES.index("unstable physics")
+    sel = np.flatnonzero(r["intervention"] & np.isin(r["category"], (reach, unstable)))
     print(f"recoveries for an object out of reach or unstable physics, step by step: {len(sel)}")
     for i in sel:
         w, t = _episode(r, i)
@@ -273,7 +277,7 @@ def explain_recoveries(r: dict) -> None:
         prev = "a fresh layout" if r["prev_task"][i] < 0 else NAMES[r["prev_task"][i]]
         print(f"  episode {i}: {NAMES[r['task'][i]]} after {prev}, {CATEGORIES[r['category'][i]]}; waypoints "
               f"{_timeline(wp)}")
-        if r["category"][i] == 3:
+        if r["category"][i] == unstable:
             same = np.all(z[1:] == z[:-1], axis=1)
             k = n - 1
             while k > 0 and same[k - 1]:
