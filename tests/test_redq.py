@@ -293,6 +293,27 @@ def test_bc_term_pulls_the_residual_to_the_demonstrated_action(fx):
     assert err.max() < 0.1 * float(np.abs(BIAS).min()), err
 
 
+def test_bc_term_counts_an_unreachable_demonstration_at_the_residuals_bound(fx):
+    """A demonstrated action farther from the base action than the residual reaches (residual_scale * delta_range
+    per dimension) is clipped to that bound before the squared distance: the term cannot exceed what the bound
+    gives, and a demonstration just inside the bound counts as it is."""
+    hp = config.default_hparams(CFG, residual_scale=0.5, bc_weight=1.0, offline_fraction=1.0)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    obs = jax.nn.one_hot(jnp.zeros(8, jnp.int32), NS)
+    base = jnp.zeros((8, 2))
+    k = jax.random.PRNGKey(3)
+
+    def bc_of(demo):
+        batch = one_step(obs, base, jnp.broadcast_to(jnp.asarray(demo, jnp.float32), (8, 2)), jnp.zeros(8))
+        return float(fx.learner.actor_loss(state.params, state.log_temp, batch, k, hp)[1]["bc"])
+
+    at_bound = bc_of([0.5, 0.0])  # one largest correction (0.5 * 1.0) away in the first dimension
+    np.testing.assert_allclose(bc_of([0.9, 0.0]), at_bound, rtol=1e-5)   # past the bound: clipped to it
+    assert bc_of([0.45, 0.0]) < at_bound                                  # inside: the distance itself
+    # with the residual at ~0 (zero mean, std 0.05), at the bound the first dimension's distance is ~1 unit
+    np.testing.assert_allclose(at_bound, 0.5 * 1.0 + 0.5 * 0.0, atol=0.02)
+
+
 def test_explore_scale_widens_only_the_collection_noise(fx):
     """``hparams.explore_scale`` multiplies the std of the residual sampled while collecting (traced: one program
     for any scale); the deterministic action does not move."""

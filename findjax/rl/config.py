@@ -194,7 +194,8 @@ class Hparams(NamedTuple):
     explore_scale: jnp.ndarray      # multiplies the actor's std (fixed or learned) for the residual sampled while
                                     # collecting; 1: as configured (the actor loss and the target use the std itself)
     bc_weight: jnp.ndarray          # TD3+BC term in the actor loss: weight of the squared distance, in residual
-                                    # units, from the demonstrated action on the batch's offline rows; 0: off
+                                    # units, from the demonstrated action (clipped to what the residual can reach
+                                    # from the row's base action) on the batch's offline rows; 0: off
 
 
 def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:

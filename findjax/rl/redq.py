@@ -276,9 +276,15 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         # largest correction per dimension. Those rows are the batch's first round(offline_fraction * B)
         # (replay.sample_mixed's layout; the caller passes the fraction it sampled with). Sharded, B is a device's
         # share, sampled on that device in the same layout (a pre-sampled global batch split over devices is
-        # read share by share)
-        unit = hp.residual_scale * delta_range + 1e-6
-        bc = jnp.mean(jnp.square((a - batch.action) / unit), axis=-1)
+        # read share by share). The demonstrated action is first clipped to what the residual can reach from the
+        # row's base action (+- one largest correction per dimension): a demonstrated step the residual cannot
+        # produce (the simulator's base releasing the gripper early, 2 % of the demonstration steps, a gripper
+        # difference of 20 largest corrections) would otherwise weigh ~400x a reachable one in the squared
+        # distance and push the residual to its bound on those rows instead of teaching the reachable rest
+        reach = hp.residual_scale * delta_range
+        unit = reach + 1e-6
+        target = jnp.clip(batch.action, batch.base_action - reach, batch.base_action + reach)
+        bc = jnp.mean(jnp.square((a - target) / unit), axis=-1)
         n = bc.shape[0]
         demo = (jnp.arange(n) < jnp.round(hp.offline_fraction * n)).astype(bc.dtype)
         loss = jnp.mean(temp * logp - q + hp.bc_weight * demo * bc)
