@@ -6,8 +6,9 @@ mean of its last evaluations, and the learner's last mean Q and executed correct
 
 Reads a run folder (``findjax sweep`` / ``findjax train``) or a ``.tgz`` of one (``benchmarks/gpu.sh sweep``).
 Columns: evaluation success (mean over the variant's seeds) at the evaluation nearest each ``--at`` value and at
-the last one; the mean of the last ``--last`` evaluation points; ``learner/q_mean`` and ``residual_norm`` (the norm
-of executed minus base action, averaged over the chunk's steps) of the last chunk, averaged over seeds.
+the last one; the mean of the last ``--last`` evaluation points; ``learner/q_mean``, ``residual_norm`` (the norm of executed
+minus base action, averaged over the chunk's steps) and ``gate_open`` (the share of steps the gate executed the
+residual; "-" in runs logged before it existed) of the last chunk, averaged over seeds.
 """
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def table(run: dict, at: list[int], last: int) -> str:
     steps = np.asarray(first["online_steps"], float)
     cols = sorted({int(np.argmin(np.abs(steps - a))) for a in at} | {len(steps) - 1})
     head = ["variant", "seeds"] + [_steps_label(steps[i]) for i in cols] + [f"mean of the last {last} points",
-                                                                              "mean Q", "executed correction"]
+                                                                              "mean Q", "executed correction",
+                                                                              "gate open"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for v, c in curves.items():
         members = [m["member"] for m in run["members"] if m["variant"] == v]
@@ -60,7 +62,8 @@ def table(run: dict, at: list[int], last: int) -> str:
 
         row = [v, str(c["seeds"])] + [f"{ev[i]:.3f}" for i in cols] + [f"{ev[-last:].mean():.3f}",
                                                                        last_of("learner/q_mean"),
-                                                                       last_of("residual_norm")]
+                                                                       last_of("residual_norm"),
+                                                                       last_of("gate_open")]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 

@@ -94,7 +94,8 @@ def _cmd_plot(args) -> int:
 def _cmd_eval(args) -> int:
     from findjax.train import run as run_mod
 
-    res = run_mod.evaluate_checkpoint(args.run, step=args.step, rollouts=args.rollouts, seed=args.seed)
+    res = run_mod.evaluate_checkpoint(args.run, step=args.step, rollouts=args.rollouts, seed=args.seed,
+                                      overrides=args.set)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -161,6 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--step", type=int, default=None, help="checkpoint (chunk) to load; default the latest")
     ev.add_argument("--rollouts", type=int, default=None, help="episodes per task (default: the run's)")
     ev.add_argument("--seed", type=int, default=12345)
+    ev.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="evaluate with this traced value instead of the run's, e.g. hparams.gate_on=0 (the same "
+                         "parameters without the critic gate) or hparams.residual_scale=0 (the base policy); "
+                         "hparams.* and loop.* only (repeatable)")
     ev.set_defaults(fn=_cmd_eval)
 
     from findjax.adapters import robot_loop, vlm_eval  # light imports: jax starts only when a command runs

@@ -127,6 +127,18 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
     ev = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0)
     assert ev["checkpoint_chunk"] == 3 and len(ev["members"]) == 1
     assert 0.0 <= ev["members"][0]["mean_success"] <= 1.0
+    # traced values overridden at evaluation: with residual_scale 0 every checkpoint is the base policy, so two
+    # checkpoints give the same result on the same keys; shapes and unknown fields are refused by name
+    base3 = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0, overrides=["hparams.residual_scale=0"])
+    base2 = run.evaluate_checkpoint(str(out), step=2, trainer=trainer, seed=0,
+                                    overrides={"hparams": {"residual_scale": 0.0}})
+    assert base3["checkpoint_chunk"] == 3 and base2["checkpoint_chunk"] == 2
+    assert base3["overrides"] == {"hparams": {"residual_scale": 0}}
+    assert base3["members"][0]["success"] == base2["members"][0]["success"]
+    with pytest.raises(ConfigError, match="train"):
+        run.evaluate_checkpoint(str(out), trainer=trainer, overrides=["train.num_workspaces=4"])
+    with pytest.raises(ConfigError, match="gate_onn"):
+        run.evaluate_checkpoint(str(out), trainer=trainer, overrides=["hparams.gate_onn=0"])
     # Table 1 from the run's episode records agrees with the run's own counters
     st = stats_from_run(str(out))
     last = records(out / "metrics.jsonl")[-1]
@@ -148,7 +160,8 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
 
 def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, capsys):
     """experiments/sweep_table.py (the RESULTS.md sweep tables) on the tiny run: a column per requested
-    evaluation, the last evaluations' mean, the last chunk's mean Q and executed correction; the same from a .tgz."""
+    evaluation, the last evaluations' mean, the last chunk's mean Q, executed correction and gate-open share; the
+    same from a .tgz."""
     import importlib.util
     import tarfile
 
@@ -161,15 +174,18 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
     text = capsys.readouterr().out
     head, rule, row = text.strip().splitlines()
     assert [c.strip() for c in head.strip("|").split("|")] == [
-        "variant", "seeds", "0", "800", "1200", "mean of the last 2 points", "mean Q", "executed correction"]
+        "variant", "seeds", "0", "800", "1200", "mean of the last 2 points", "mean Q", "executed correction",
+        "gate open"]
     evals = [e["mean_success"] for e in records(out / "evals.jsonl")]
     last_metrics = records(out / "metrics.jsonl")[-1]
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[0] == json.loads((out / "config.json").read_text())["members"][0]["variant"] and cells[1] == "1"
     assert [float(c) for c in cells[2:5]] == pytest.approx(evals, abs=5e-4)
-    assert float(cells[-3]) == pytest.approx(np.mean(evals[-2:]), abs=5e-4)
-    assert float(cells[-2]) == pytest.approx(last_metrics["learner/q_mean"], abs=5e-4)
-    assert float(cells[-1]) == pytest.approx(last_metrics["residual_norm"], abs=5e-4)
+    assert float(cells[-4]) == pytest.approx(np.mean(evals[-2:]), abs=5e-4)
+    assert float(cells[-3]) == pytest.approx(last_metrics["learner/q_mean"], abs=5e-4)
+    assert float(cells[-2]) == pytest.approx(last_metrics["residual_norm"], abs=5e-4)
+    assert float(cells[-1]) == pytest.approx(last_metrics["gate_open"], abs=5e-4)
+    assert 0.0 <= last_metrics["gate_open"] <= 1.0
     arch = tmp_path / "run.tgz"
     with tarfile.open(arch, "w:gz") as tf:
         tf.add(out, arcname="run")

@@ -146,7 +146,10 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
         st = st._replace(learner=lstate, updates=st.updates + ready)
         metrics = {"ended": ev.ended, "task": ev.task, "success": ev.success, "reward": ev.reward,
                    "intervention": ev.intervention, "category": ev.category, "ep_len": ev.ep_len, "updated": ready,
-                   "learner": lm, "residual_norm": jnp.linalg.norm(a_exec - a_base, axis=-1).mean()}
+                   "learner": lm, "residual_norm": jnp.linalg.norm(a_exec - a_base, axis=-1).mean(),
+                   # the share of workspaces whose executed action is not the base's (the critic gate let the
+                   # residual through; 1 with the gate off)
+                   "gate_open": jnp.mean(jnp.any(a_exec != a_base, axis=-1).astype(jnp.float32))}
         return st, metrics
 
     def chunk(st: TrainState, key, hp: Hparams, lp: LoopParams):

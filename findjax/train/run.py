@@ -45,7 +45,7 @@ from findjax.rl.config import Hparams
 from findjax.rl.redq import make_learner
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
-from findjax.train.config import ConfigError, Resolved, parse_overrides, resolve, to_jsonable
+from findjax.train.config import ConfigError, Resolved, merge, parse_overrides, resolve, to_jsonable
 from findjax.train.fused import make_train
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
@@ -79,8 +79,6 @@ def members_of(res: Resolved, variants: Mapping[str, Mapping] | None) -> tuple[l
 
 
 def resolve_variant(res: Resolved, over: Mapping, name: str) -> Resolved:
-    from findjax.train.config import merge
-
     try:
         return resolve(res.preset, merge(res.overrides, over))
     except ConfigError as e:
@@ -413,7 +411,8 @@ def run(
                    "tasks_sampled": np.bincount(task[i][ended[i]], minlength=8).tolist() if len(t_idx) else [0] * 8,
                    "interventions": {CATEGORIES[k]: int(interv[i, k]) for k in range(4)},
                    "online_replay": int(h["replay"][i]), "refused_transitions": int(h["refused"][i]),
-                   "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()), "learner": lm,
+                   "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()),
+                   "gate_open": float(np.asarray(m["gate_open"][i]).mean()), "learner": lm,
                    "chunk_s": round(dt, 3), "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
             metrics_log.log(online, _flat(rec))
             rec_last.append(rec)
@@ -479,18 +478,28 @@ def evaluate_members(res: Resolved, rows: list[dict], hp: Hparams, params, rollo
 
 
 def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | None = None, seed: int = EVAL_SEED,
-                        trainer: Trainer | None = None) -> dict:
+                        trainer: Trainer | None = None, overrides: Mapping | Sequence[str] | None = None) -> dict:
     """Independent evaluation of a run folder's checkpoint: per member, per-task and mean oracle success over
-    ``rollouts`` fresh-layout episodes per task (default: the run's ``eval_rollouts``), keys from ``seed``."""
+    ``rollouts`` fresh-layout episodes per task (default: the run's ``eval_rollouts``), keys from ``seed``.
+
+    ``overrides``: traced values to evaluate with instead of the run's, for every member (``{"hparams": {...},
+    "loop": {...}}`` or ``["hparams.gate_on=0", ...]``), e.g. the same parameters without the critic gate; checked
+    as a run's ``--set`` is."""
     p = pathlib.Path(run_dir)
     config = json.loads((p / "config.json").read_text())
     over = dict(config["overrides"])
     if rollouts is not None:
         over = {**over, "run": {**over.get("run", {}), "eval_rollouts": int(rollouts)}}
     res = resolve(config["preset"], over)
+    extra = {} if overrides is None else dict(overrides) if isinstance(overrides, Mapping) else \
+        parse_overrides(overrides)
+    bad = sorted(set(extra) - {"hparams", "loop"})
+    if bad:
+        raise ConfigError(f"evaluate_checkpoint: only hparams.* and loop.* values can be overridden on a "
+                          f"checkpoint (the rest set the trained program's shapes); got {bad}")
     variants = {}
     for row in config["members"]:
-        variants.setdefault(row["variant"], row["overrides"])
+        variants.setdefault(row["variant"], merge(row["overrides"], extra))
     rows, hp, lp = members_of(res, variants)
     res = res._replace(train=dataclasses.replace(res.train, offline_capacity=config["train"]["offline_capacity"]))
     tr = trainer or Trainer(res, len(rows))
@@ -501,4 +510,4 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
                                trainer=tr)
     return {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
-            "seed": seed, "members": [{k: m[k] for k in m if k != "episodes"} for m in members]}
+            "seed": seed, "overrides": extra, "members": [{k: m[k] for k in m if k != "episodes"} for m in members]}
