@@ -6,7 +6,7 @@ import pytest
 
 from findjax.agent import curriculum as C
 from findjax.agent import feasibility as F
-from findjax.agent.evaluate import make_evaluator, success_rates
+from findjax.agent.evaluate import make_evaluator
 from findjax.agent.loop import LoopParams, make_loop
 from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy
 from findjax.tasks import INVERSE
@@ -22,14 +22,19 @@ def expert_eval(sim):
 
 
 # Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;
-# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail here until then). 3 layouts per task
-# pass or fail by chance at 95-99 % and flip with any change to the compiled program: a failure here is a prompt to
-# measure (experiments/calibrate_base.py), not proof of a regression.
+# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail here until then): that is where the
+# per-task bar is measured. 3 layouts per task cannot show 95 % per task; the physics is chaotic, so which of them
+# fail changes with the CPU's float code (an AMD EPYC without AVX-512 failed unhang on one of these 3 layouts, the
+# machines before it none, the same commit). What 24 episodes can show: no task broken (at least 2 of its 3) and
+# no broad regression (at most 2 failures in 24). At a true rate of 98 % on every task that fails by chance with
+# probability ~2 %, at the worst measured task's 96.2 % ~9 %; a task at 50 % fails it in at least half of the
+# layout draws and a task at 0 % always. A failure is a prompt to measure (experiments/calibrate_base.py).
 @pytest.mark.parametrize("task", range(8))
 def test_scripted_expert_solves_every_task(expert_eval, task):
     assert np.asarray(expert_eval.feasible)[task].all()
-    rate, mean = success_rates(expert_eval)
-    assert rate[task] >= 0.95, (task, rate)
+    succ = np.asarray(expert_eval.success)
+    assert succ[task].sum() >= EPISODES - 1, (task, succ.sum(axis=1))
+    assert succ.size - succ.sum() <= 2, succ.sum(axis=1)
 
 
 @pytest.fixture(scope="module")
