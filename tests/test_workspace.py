@@ -38,6 +38,14 @@ def test_cpu_flag_in_effect_after_import():
     assert count == "3"
 
 
+def test_importing_the_workspace_prints_nothing_on_stdout():
+    """MJX's notice that warp-lang is missing goes to stderr: commands that print JSON (findjax eval) stay
+    parseable when piped."""
+    out = subprocess.run([sys.executable, "-c", "import findjax.sim.workspace"], env=dict(os.environ,
+                         JAX_PLATFORMS="cpu"), capture_output=True, text=True, check=True).stdout
+    assert out == ""
+
+
 def test_cpu_flag_respects_user_choice():
     env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true --foo"}
     assert findjax._xla.apply_cpu_flags(env, force=True) == "--xla_cpu_use_fusion_emitters=true --foo"

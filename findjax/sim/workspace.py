@@ -22,16 +22,22 @@ Unstable physics (a non-finite or exploding state after a step) is detected per 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import pathlib
+import sys
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# MJX prints "Failed to import warp" to stdout when warp-lang is absent (findjax runs impl="jax"): on stderr
+# instead, so that the commands whose output is JSON (findjax eval, ...) stay parseable
+with contextlib.redirect_stdout(sys.stderr):
+    from mujoco import mjx
 
 from findjax import _lapack
 from findjax.sim import layout as L
