@@ -129,7 +129,14 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
     assert 0.0 <= ev["members"][0]["mean_success"] <= 1.0
     # traced values overridden at evaluation: with residual_scale 0 every checkpoint is the base policy, so two
     # checkpoints give the same result on the same keys; shapes and unknown fields are refused by name
-    base3 = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0, overrides=["hparams.residual_scale=0"])
+    seen = []
+    evaluate = trainer.evaluate
+    trainer.evaluate = lambda k, p, hp: seen.append(np.asarray(hp.residual_scale)) or evaluate(k, p, hp)
+    try:
+        base3 = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0, overrides=["hparams.residual_scale=0"])
+    finally:
+        trainer.evaluate = evaluate
+    assert len(seen) == 1 and np.all(seen[0] == 0.0)  # the override reached the evaluator's hparams
     base2 = run.evaluate_checkpoint(str(out), step=2, trainer=trainer, seed=0,
                                     overrides={"hparams": {"residual_scale": 0.0}})
     assert base3["checkpoint_chunk"] == 3 and base2["checkpoint_chunk"] == 2
