@@ -8,8 +8,13 @@ the end of the episode (the policy's done or the task's time limit), three rows 
 - ``base``: the default base policy (``policy.base``), as the training starts from;
 - ``offset cancelled``: every executed position is the base's minus this episode's offset (systematic bias +
   jitter): the best a position-only residual can do; noise and the premature release stay;
+- ``bias cancelled``: only the task's systematic part of the offset (``policy.base.task_bias``) is taken off, the
+  episode's jitter stays: what a residual that knows the task but not the episode could do (a constant
+  correction per task, the easiest thing for the learner to find);
 - ``offset cancelled, no early release``: also without the premature release (a residual would need the whole
   gripper range to undo it; the default residual moves the gripper command by at most 0.05).
+- with ``--bias-scales 0.5,2``: ``base, bias x k``, the base policy with its systematic offset scaled by k (the
+  oracle's bias term run backwards), for calibrating an imperfection without recompiling per value;
 - with ``--explore-scales 1,6``: ``base, collection noise x k``, the base policy with the noise the training loop
   adds while collecting before the actor has learnt anything: ``u = tanh(N(0, (k * fixed_std)^2))`` per
   dimension, combined as the learner does (``findjax.rl.redq.combine_actions``, the presets' residual scale and
@@ -34,7 +39,7 @@ from findjax.agent import feasibility as F
 from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
 from findjax.agent.loop import TIME_LIMIT
-from findjax.policy.base import Imperfection, make_base_policy
+from findjax.policy.base import Imperfection, make_base_policy, task_bias
 from findjax.policy.scripted import ExpertConfig
 from findjax.rl import config as rl_config
 from findjax.rl.redq import combine_actions
@@ -43,19 +48,24 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.config import RESIDUAL_LEARNER
 
-ROWS = (("base", Imperfection(), 0.0), ("offset cancelled", Imperfection(), 1.0),
-        ("offset cancelled, no early release", Imperfection(early_release=(0.0,) * 8), 1.0))
+# (name, imperfection, cancel the episode's whole offset, cancel only the task's bias)
+ROWS = (("base", Imperfection(), 0.0, 0.0), ("offset cancelled", Imperfection(), 1.0, 0.0),
+        ("bias cancelled", Imperfection(), 0.0, 1.0),
+        ("offset cancelled, no early release", Imperfection(early_release=(0.0,) * 8), 1.0, 0.0))
 
 
 def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: ExpertConfig = ExpertConfig()):
-    """``run(key, cancel, noise) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1] scales the
-    oracle's correction, ``noise`` the collection noise's std in the actor's units (0: none); both traced."""
+    """``run(key, cancel, cancel_bias, noise) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1]
+    scales the oracle's correction of the whole offset, ``cancel_bias`` of the task's bias alone, ``noise`` the
+    collection noise's std in the actor's units (0: none); all traced."""
     reset, act = make_base_policy(imp, expert)
     T = TIME_LIMIT[task]
     space = rl_config.ee_pose_space(pos_low=ws.config.ee_low, pos_high=ws.config.ee_high)
     scale = float(rl_config.default_hparams().residual_scale)
 
-    def run(key, cancel, noise):
+    bias = task_bias(imp)[task]
+
+    def run(key, cancel, cancel_bias, noise):
         k_lay, k_pol, k_run = jax.random.split(key, 3)
         lay = jax.vmap(lambda k: sample_layout(k, TASK_LAYOUTS[task]))(jax.random.split(k_lay, n))
         sim = jax.vmap(ws.init)(lay)
@@ -68,7 +78,7 @@ def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: Expert
             z = jax.vmap(ws.scene_state)(sim)
             k_act, k_u = jax.random.split(k)
             proposed, st2 = jax.vmap(act)(st, z, jax.random.split(k_act, n))
-            a = proposed.at[:, :3].add(-cancel * st.offset)
+            a = proposed.at[:, :3].add(-cancel * st.offset - cancel_bias * bias)
             u = jnp.tanh(noise * jax.random.normal(k_u, a.shape))
             a = jnp.where(noise > 0, combine_actions(space, a, u, scale), a)  # noise 0: the rows as before
             st2 = st2.executed(proposed, a)
@@ -96,26 +106,51 @@ def main(argv=None) -> int:
     p.add_argument("--still-speed", type=float, default=ExpertConfig().still_speed,
                    help="metres per step under which a still waypoint counts as reached (ExpertConfig.still_speed; "
                         "a large value turns the rule off)")
-    p.add_argument("--no-oracle", action="store_true", help="skip the two offset-cancelled rows")
+    p.add_argument("--no-oracle", action="store_true", help="skip the oracle rows (offset / bias cancelled)")
+    p.add_argument("--bias-m", default="", help="the systematic offset per task in metres, 8 comma-separated values "
+                   "(or one for all), replacing policy.base.DEFAULT_BIAS in every row")
+    p.add_argument("--jitter-m", default="", help="the per-episode jitter's std per task, as --bias-m")
+    p.add_argument("--bias-scales", default="", help="comma-separated k: add a row of the base policy with its "
+                   "systematic offset times k (one compiled program for all k: the oracle's bias term at 1 - k)")
+    p.add_argument("--rows", default="", help="comma-separated row names to run (default: all)")
     p.add_argument("--out", default=None, help="JSON with the table")
     a = p.parse_args(argv)
     tasks = [NAMES.index(t) if t in NAMES else int(t) for t in a.tasks.split(",")]
-    ws = Workspace()
+    change = {}
+    for name, arg in (("bias_m", a.bias_m), ("jitter_m", a.jitter_m)):
+        if arg:
+            try:
+                v = tuple(float(x) for x in arg.split(","))
+            except ValueError:
+                p.error(f"--{name.replace('_', '-')}: numbers expected, got {arg!r}")
+            if len(v) not in (1, 8) or min(v) < 0:
+                p.error(f"--{name.replace('_', '-')}: 1 or 8 values >= 0 expected, got {arg!r}")
+            change[name] = v * 8 if len(v) == 1 else v
     std = RESIDUAL_LEARNER["fixed_std"]  # the presets' exploration std (actor units)
     rows = [r + (0.0,) for r in (ROWS[:1] if a.no_oracle else ROWS)]
-    rows += [(f"base, collection noise x {k}", Imperfection(), 0.0, float(k) * std)
+    if a.rows:
+        keep = a.rows.split(",")
+        unknown = [r for r in keep if r not in [row[0] for row in ROWS]]
+        if unknown:
+            p.error(f"--rows: unknown row(s) {unknown}; rows are {[row[0] for row in ROWS]}")
+        rows = [r for r in rows if r[0] in keep]
+    rows += [(f"base, collection noise x {k}", Imperfection(), 0.0, 0.0, float(k) * std)
              for k in filter(None, a.explore_scales.split(","))]
+    rows += [(f"base, bias x {k}", Imperfection(), 0.0, 1.0 - float(k), 0.0)
+             for k in filter(None, a.bias_scales.split(","))]
+    rows = [(name, imp._replace(**change), *rest) for name, imp, *rest in rows]
+    ws = Workspace()
     table = []
     for task in tasks:
         runs = {}  # rows with the same imperfection share one compiled program (``cancel`` is traced)
-        for name, imp, cancel, noise in rows:
+        for name, imp, cancel, cancel_bias, noise in rows:
             if imp not in runs:
                 runs[imp] = make_run(ws, task, a.batch, imp, ExpertConfig(still_speed=a.still_speed))
             run = runs[imp]
             t0 = time.perf_counter()
             succ, lens = [], []
             for r in range(a.repeats):
-                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, noise))
+                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, cancel_bias, noise))
                 succ.append(np.asarray(s)[np.asarray(f)])
                 lens.append(np.asarray(n))
             s, n = np.concatenate(succ), np.concatenate(lens)

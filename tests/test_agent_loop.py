@@ -8,7 +8,8 @@ from findjax.agent import curriculum as C
 from findjax.agent import feasibility as F
 from findjax.agent.evaluate import make_evaluator
 from findjax.agent.loop import LoopParams, make_loop
-from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy
+from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy, task_bias
+from findjax.sim import layout as L
 from findjax.tasks import INVERSE
 
 EPISODES = 3  # per task in the expert test: 24 workspaces, one compiled program
@@ -93,3 +94,11 @@ def test_imperfection_is_seeded_configuration():
     np.testing.assert_array_equal(np.asarray(_bias_dirs(0)), d0)
     p = Imperfection.perfect()
     assert p.noise_m == 0 and max(p.bias_m) == 0 and max(p.early_release) == 0
+    # the task's systematic part of an episode's offset: with the jitter off, every episode's offset is exactly it
+    imp = Imperfection(jitter_m=(0.0,) * 8, seed=3)
+    bias = np.asarray(task_bias(imp))
+    np.testing.assert_allclose(bias, np.asarray(imp.bias_m)[:, None] * np.asarray(_bias_dirs(3)), atol=1e-7)
+    reset, _ = make_base_policy(imp)
+    z = np.zeros(L.Z_SIZE, np.float32)
+    for t in (0, 5):
+        np.testing.assert_allclose(np.asarray(reset(jax.random.PRNGKey(t), t, z).offset), bias[t], atol=1e-7)

@@ -235,3 +235,61 @@ def test_loop_failures_explains_unstable_and_unreachable_recoveries(capsys):
     assert out[6] == "  episode 1: stack after cube_into_bowl, outside reachable workspace; waypoints 0:2 3:3"
     assert out[7].startswith("    cube b left the box at episode step 3 (waypoint 3)")
     assert "at (450, 500, 25) mm moving 450 mm per step" in out[7]
+
+
+def test_residual_ceiling_checks_its_imperfection_arguments_before_building_anything(capsys):
+    mod = _load("residual_ceiling")
+    for argv, msg in ((["--bias-m", "0.01,0.02"], "1 or 8 values"), (["--jitter-m", "a"], "numbers expected"),
+                      (["--bias-m", "-0.01"], "1 or 8 values >= 0"), (["--rows", "base,nonsense"], "unknown row")):
+        try:
+            mod.main(argv)
+        except SystemExit as e:
+            assert e.code == 2
+        else:
+            raise AssertionError(f"{argv} was accepted")
+        assert msg in capsys.readouterr().err
+
+
+def test_residual_regression_scores_and_inputs():
+    """The per-task-mean baseline and R^2 by hand; the ``actor+rel`` inputs are the base action's position minus the
+    gripper's and each object's, appended to the actor's own inputs."""
+    import jax
+    import jax.numpy as jnp
+
+    from findjax.rl.redq import make_learner
+    from findjax.train.run import resolve_run
+
+    mod = _load("residual_regression")
+    tgt = np.zeros((4, 8), np.float32)
+    tgt[:, 0] = [1.0, 3.0, -1.0, 1.0]
+    train = {"task": np.asarray([0, 0, 1, 1]), "target": tgt}  # task means on x: 2 and 0
+    test = {"task": np.asarray([0, 1]), "target": tgt[[0, 2]]}  # x: 1 (task 0), -1 (task 1); mean 0, SS = 2
+    # predictions 2 and 0: squared errors 1 + 1 = 2 against a total sum of squares of 2 -> R^2 = 0
+    assert abs(mod.per_task_mean_r2(train, test)) < 1e-6
+    learner = make_learner(resolve_run("cpu").train.learner)
+    lang_p = learner.init(jax.random.PRNGKey(0)).params.lang
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(rng.uniform(0, 0.5, (3, L.Z_SIZE)), jnp.float32)
+    a_base = jnp.asarray(rng.uniform(0, 0.5, (3, 8)), jnp.float32)
+    task = jnp.asarray([0, 3, 7])
+    dim0, plain = mod.make_inputs(learner, "actor")
+    dim1, rel = mod.make_inputs(learner, "actor+rel")
+    x0, x1 = np.asarray(plain(lang_p, z, a_base, task)), np.asarray(rel(lang_p, z, a_base, task))
+    assert x0.shape == (3, dim0) and x1.shape == (3, dim1) and dim1 == dim0 + 12
+    np.testing.assert_array_equal(x1[:, :dim0], x0)
+    p = np.asarray(a_base)[:, :3]
+    zz = np.asarray(z)
+    want = np.concatenate([p - zz[:, L.EE_POS], p - zz[:, L.CUBE_A_POS], p - zz[:, L.CUBE_B_POS],
+                           p - zz[:, L.MUG_POS]], -1)
+    np.testing.assert_allclose(x1[:, dim0:], want, atol=1e-6)
+    init, mean_u = mod.make_actor(learner, dim1)
+    u = np.asarray(mean_u(init(jax.random.PRNGKey(1)), jnp.asarray(x1)))
+    np.testing.assert_array_equal(u, 0.0)  # the mean head starts at zero, as the learner's actor does
+    fit, predict, opt_init = mod.make_fit(rel, mean_u, lr=1e-2, batch=3, steps=200)
+    rows = {"z": z, "a_base": a_base, "task": task,
+            "target": jnp.zeros((3, 8)).at[:, 0].set(jnp.asarray([0.3, -0.2, 0.1]))}
+    ap = init(jax.random.PRNGKey(1))
+    ap, _, losses = fit(jax.random.PRNGKey(2), ap, opt_init(ap), lang_p, rows)
+    assert float(losses[-1]) < 0.1 * float(losses[0])
+    s = mod.score(predict, ap, lang_p, {k: np.asarray(v) for k, v in rows.items()})
+    assert s["r2_pos"] > 0.9 and s["mse"] < s["zero_mse"]

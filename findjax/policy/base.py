@@ -71,6 +71,12 @@ def _bias_dirs(seed: int) -> jax.Array:
     return jnp.stack([jnp.cos(ang), jnp.sin(ang), jnp.zeros_like(ang)], -1)
 
 
+def task_bias(imp: Imperfection) -> jax.Array:
+    """[8, 3] each task's systematic offset (metres): the part of an episode's shift that is the same in every
+    episode of the task, and so the part a residual that knows only the task could cancel."""
+    return jnp.asarray(imp.bias_m, jnp.float32)[:, None] * _bias_dirs(imp.seed)
+
+
 def release_early(wps, n, dz):
     """A plan with a premature release: the last lowering before the hand lets go (the last closed waypoint before
     the first open one after a grasp) becomes an open command ``dz`` higher. A loosened-grip step (``S.RELAX``)
@@ -90,7 +96,7 @@ def release_early(wps, n, dz):
 
 def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S.ExpertConfig()):
     """Returns (reset(key, task, z) -> BaseState, act(state, z, key) -> (action [8], state)), per workspace."""
-    bias = jnp.asarray(imp.bias_m, jnp.float32)[:, None] * _bias_dirs(imp.seed)
+    bias = task_bias(imp)
     jitter = jnp.asarray(imp.jitter_m, jnp.float32)
     early_p = jnp.asarray(imp.early_release, jnp.float32)
 
