@@ -107,6 +107,9 @@ def main(argv=None) -> int:
                    help="metres per step under which a still waypoint counts as reached (ExpertConfig.still_speed; "
                         "a large value turns the rule off)")
     p.add_argument("--no-oracle", action="store_true", help="skip the oracle rows (offset / bias cancelled)")
+    p.add_argument("--imperfection", default="default", choices=("default", "jitter_dominant"),
+                   help="the base policy's errors to start from: policy.base's default or "
+                        "Imperfection.jitter_dominant() (the default before the seventeenth session)")
     p.add_argument("--bias-m", default="", help="the systematic offset per task in metres, 8 comma-separated values "
                    "(or one for all), replacing policy.base.DEFAULT_BIAS in every row")
     p.add_argument("--jitter-m", default="", help="the per-episode jitter's std per task, as --bias-m")
@@ -138,6 +141,9 @@ def main(argv=None) -> int:
              for k in filter(None, a.explore_scales.split(","))]
     rows += [(f"base, bias x {k}", Imperfection(), 0.0, 1.0 - float(k), 0.0)
              for k in filter(None, a.bias_scales.split(","))]
+    if a.imperfection == "jitter_dominant":
+        jd = Imperfection.jitter_dominant()
+        change = {"bias_m": jd.bias_m, "jitter_m": jd.jitter_m, **change}
     rows = [(name, imp._replace(**change), *rest) for name, imp, *rest in rows]
     ws = Workspace()
     table = []

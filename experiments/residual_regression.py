@@ -37,7 +37,7 @@ import numpy as np
 
 from findjax.agent.evaluate import make_evaluator, sample_task_layouts, task_rates
 from findjax.agent.loop import TIME_LIMIT
-from findjax.policy.base import make_base_policy
+from findjax.policy.base import Imperfection, make_base_policy
 from findjax.rl import adam as adam_lib
 from findjax.rl import encoders as E
 from findjax.rl import networks
@@ -161,8 +161,11 @@ def score(predict, actor_p, lang_p, rows, chunk: int = 65536) -> dict:
                                                rows["task"][i:i + chunk])) for i in range(0, len(rows["task"]), chunk)])
     err = np.square(preds - rows["target"]).sum(-1)
     tgt = rows["target"][:, :3]
-    r2 = lambda m: float(1.0 - np.square(preds[m, :3] - tgt[m]).sum() / max(np.square(tgt[m] - tgt[m].mean(0)).sum(),  # noqa: E731
-                                                                           1e-12))
+
+    def r2(m):
+        ss = max(float(np.square(tgt[m] - tgt[m].mean(0)).sum()), 1e-12)
+        return float(1.0 - np.square(preds[m, :3] - tgt[m]).sum() / ss)
+
     per_task = {NAMES[t]: r2(rows["task"] == t) for t in range(8) if np.any(rows["task"] == t)}
     return {"mse": float(err.mean()), "zero_mse": float(np.square(rows["target"]).sum(-1).mean()),
             "r2_pos": r2(np.ones(len(err), bool)), "r2_pos_per_task": per_task}
@@ -187,13 +190,20 @@ def main(argv=None) -> int:
     p.add_argument("--score-every", type=int, default=250, help="score the held-out rows every this many updates")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--imperfection", default="default", choices=("default", "jitter_dominant"),
+                   help="the base policy's errors: the preset's (policy.base's default) or "
+                        "Imperfection.jitter_dominant() (the default before the seventeenth session)")
     p.add_argument("--inputs", default="actor", choices=INPUTS, help="what the network sees (see make_inputs)")
     p.add_argument("--holdout-episodes", type=int, default=16, help="base-policy episodes per task, never fitted, "
                    "scored after every round (the base's own states); 0: none")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
-    res = resolve_run(a.preset)
+    over = None
+    if a.imperfection == "jitter_dominant":
+        jd = Imperfection.jitter_dominant()
+        over = {"train": {"imperfection": {"bias_m": list(jd.bias_m), "jitter_m": list(jd.jitter_m)}}}
+    res = resolve_run(a.preset, over)
     cfg = res.train
     if cfg.learner.encoder != "state":
         p.error("--preset: this check needs the state encoder")

@@ -1,24 +1,27 @@
 """The default frozen base policy: the scripted expert with the errors a learned policy makes.
 
 The stand-in for the paper's fine-tuned pi0.5 (about 55 % mean success over the eight tasks, some tasks easy,
-some hard). Its imperfection is configuration (``Imperfection``), seeded, and of three kinds a residual can
-correct:
+some hard). Its imperfection is configuration (``Imperfection``), seeded, and of four kinds:
 
 - systematic offset: every waypoint of a task's episode is shifted by a fixed per-task vector (a perception bias
   of that task: the policy reaches consistently a little to one side), magnitude ``bias_m[task]`` in a direction
-  drawn once from ``seed``;
-- per-episode jitter: an extra shift drawn per episode (std ``jitter_m[task]``), so outcomes vary episode to
-  episode rather than all failing or all passing;
+  drawn once from ``seed`` (``task_bias``);
+- per-episode jitter: an extra shift drawn per episode (std ``jitter_m[task]`` per horizontal axis), so outcomes
+  vary episode to episode rather than all failing or all passing;
 - timing: with probability ``early_release[task]`` an episode opens the gripper ``early_dz`` above the place
   point (a premature release: the object drops and may tumble or miss);
 - noise: Gaussian noise of std ``noise_m`` on every commanded position.
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
-Measured (experiments/RESULTS.md, `benchmarks/gpu.sh calibrate`): these defaults give a **55.1 %** mean over
-1024 fresh layouts per task on an H200 (13.3 % unhang to 87.5 % unstack) with the expert at c40e348, the paper's
-fine-tuned pi0.5 being ~55 %; the imperfection scaled by 0.75 / 1.5 gave 65.4 % / 41.3 % (H100, 733eaa2). The
-twelfth session's expert changes (slow first lift, mug lifted before turning, grasp turned away from obstacles)
-gave 55.9 % against 56.5 % before them on CPU (64 per task, same layouts); not yet measured on a GPU.
+
+The default mix is mostly systematic (seventeenth session, experiments/RESULTS.md "Training" section 8): the
+paper's residual lifted pi0.5 by 17 points from a few hundred episodes, so most of what it got wrong was consistent
+enough to learn. The earlier default (``Imperfection.jitter_dominant()``: jitter of 6-10 mm per axis beside biases
+of 8-16 mm) put three quarters of the correctable error in the per-episode jitter; told the exact correction at
+every step, the actor network memorised its training episodes and explained none of a new episode's jitter, and
+cancelling the task's bias alone was worth 6 points (48.8 -> 54.7 %, CPU, 32 layouts per task). Measured for the
+current default: see RESULTS.md section 8 (CPU; the >= 1000-episode GPU calibration,
+`benchmarks/gpu.sh calibrate`, has not run for it).
 """
 from __future__ import annotations
 
@@ -30,9 +33,12 @@ import jax.numpy as jnp
 from findjax.policy import scripted as S
 
 # task order: into_bowl, out_of_bowl, stack, unstack, open, close, hang, unhang
-DEFAULT_BIAS = (0.012, 0.010, 0.016, 0.010, 0.010, 0.008, 0.010, 0.008)
-DEFAULT_JITTER = (0.010, 0.008, 0.010, 0.008, 0.008, 0.006, 0.008, 0.008)
+DEFAULT_BIAS = (0.015, 0.018, 0.014, 0.010, 0.010, 0.008, 0.010, 0.006)
+DEFAULT_JITTER = (0.002, 0.0016, 0.002, 0.0016, 0.0016, 0.0012, 0.0016, 0.0016)  # a fifth of the earlier default
 DEFAULT_EARLY = (0.25, 0.2, 0.35, 0.2, 0.3, 0.2, 0.3, 0.2)
+# the default until the seventeenth session (Imperfection.jitter_dominant()): 55.1 % on an H200 with an older expert
+JITTER_DOMINANT_BIAS = (0.012, 0.010, 0.016, 0.010, 0.010, 0.008, 0.010, 0.008)
+JITTER_DOMINANT_JITTER = (0.010, 0.008, 0.010, 0.008, 0.008, 0.006, 0.008, 0.008)
 
 
 class Imperfection(NamedTuple):
@@ -47,6 +53,12 @@ class Imperfection(NamedTuple):
     def perfect() -> "Imperfection":
         z8 = (0.0,) * 8
         return Imperfection(bias_m=z8, jitter_m=z8, early_release=z8, noise_m=0.0)
+
+    @staticmethod
+    def jitter_dominant() -> "Imperfection":
+        """The default before the seventeenth session: most of the offset drawn per episode (from the config:
+        ``--set train.imperfection.bias_m=[...]`` and ``jitter_m`` with ``JITTER_DOMINANT_*``)."""
+        return Imperfection(bias_m=JITTER_DOMINANT_BIAS, jitter_m=JITTER_DOMINANT_JITTER)
 
 
 class BaseState(NamedTuple):

@@ -69,13 +69,19 @@ def _need(cond: bool, field: str, what: str, value: Any):
         raise ConfigError(f"{field}: {what}, got {value!r}")
 
 
-# The residual learner's settings of both presets: ResFiT's residual TD3 regime (a fixed exploration std of 0.05,
-# no entropy term, the actor 300x slower than the critic and idle for the first 10k critic updates) on REDQ's
-# ensemble. The REDQ / RLPD defaults of findjax.rl.config (a learned temperature, entropy in the backup, actor at
+# The residual learner's settings of both presets (the gpu preset's actor: DEMO_BC_HPARAMS below): ResFiT's
+# residual TD3 regime (a fixed exploration std of 0.05, no entropy term, the actor 300x slower than the critic
+# and idle for the first 10k critic updates) on REDQ's ensemble. The REDQ / RLPD defaults of findjax.rl.config (a learned temperature, entropy in the backup, actor at
 # the critic's 3e-4) and faster actors collapsed the base policy on the H100 (fifth session, experiments/RESULTS.md,
 # "Training"): mean success 0.58 -> 0.2-0.33 within 0.2-1.3M online steps; these stayed at the base's level.
 RESIDUAL_LEARNER = dict(fixed_std=0.05, learn_temperature=False, backup_entropy=False)
 RESIDUAL_HPARAMS = dict(actor_lr=1e-6, actor_warmup=10_000, init_temperature=1e-6)
+# The gpu preset's actor on top of them (seventeenth session, RESULTS.md "Training" section 8, CPU, one seed): the
+# scripted demonstrations in the offline half (the paper's 50 per task), a TD3+BC term that dominates the actor's
+# Q (weight 100), the actor at 1e-4 after 5,000 critic-only updates, faster targets (tau 0.05). With the default
+# base policy (mostly systematic errors) its 285k-step checkpoint read 0.78 (gate on) / 0.80 (gate off) against
+# 0.61 / 0.63 with the residual off on the same layouts; the ResFiT settings alone held the base at its level.
+DEMO_BC_HPARAMS = dict(bc_weight=100.0, actor_lr=1e-4, actor_warmup=5_000, tau=0.05)
 
 PRESETS: dict[str, dict] = {
     # finishes on a laptop CPU in minutes (most of it compiling); the actor waits 200 critic updates, not 10k
@@ -92,10 +98,11 @@ PRESETS: dict[str, dict] = {
     # (2.0 s per chunk at 4 members, 2.9 s at 8; evaluations 3.5 s / 4.4 s; ~170 s of compiling on a cold cache)
     # extrapolate to ~10 minutes: run it with --time-budget, which stops early, still evaluates, and resumes.
     "gpu": {
-        "run": dict(chunks=40, eval_every=51_200, eval_rollouts=20, final_eval_rollouts=150, checkpoint_every=0),
+        "run": dict(chunks=40, eval_every=51_200, eval_rollouts=20, final_eval_rollouts=150, checkpoint_every=0,
+                    demos_per_task=50),
         "train": dict(num_workspaces=256, chunk_steps=100, min_online=4096, online_capacity=500_000,
                       learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20, **RESIDUAL_LEARNER)),
-        "hparams": dict(RESIDUAL_HPARAMS),
+        "hparams": dict(RESIDUAL_HPARAMS, **DEMO_BC_HPARAMS),
     },
 }
 
