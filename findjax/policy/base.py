@@ -17,7 +17,7 @@ some hard). Its imperfection is configuration (``Imperfection``), seeded, and of
 The default mix is mostly systematic (seventeenth session, experiments/RESULTS.md "Training" section 8): the
 paper's residual lifted pi0.5 by 17 points from a few hundred episodes, so most of what it got wrong was consistent
 enough to learn. The earlier default (``Imperfection.jitter_dominant()``: jitter of 6-10 mm per axis beside biases
-of 8-16 mm) put three quarters of the correctable error in the per-episode jitter; told the exact correction at
+of 8-16 mm) put 24 of the 30 points its offsets cost in the per-episode jitter; told the exact correction at
 every step, the actor network memorised its training episodes and explained none of a new episode's jitter, and
 cancelling the task's bias alone was worth 6 points (48.8 -> 54.7 %, CPU, 32 layouts per task). Measured for the
 current default: see RESULTS.md section 8 (CPU; the >= 1000-episode GPU calibration,

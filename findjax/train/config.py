@@ -71,9 +71,10 @@ def _need(cond: bool, field: str, what: str, value: Any):
 
 # The residual learner's settings of both presets (the gpu preset's actor: DEMO_BC_HPARAMS below): ResFiT's
 # residual TD3 regime (a fixed exploration std of 0.05, no entropy term, the actor 300x slower than the critic
-# and idle for the first 10k critic updates) on REDQ's ensemble. The REDQ / RLPD defaults of findjax.rl.config (a learned temperature, entropy in the backup, actor at
-# the critic's 3e-4) and faster actors collapsed the base policy on the H100 (fifth session, experiments/RESULTS.md,
-# "Training"): mean success 0.58 -> 0.2-0.33 within 0.2-1.3M online steps; these stayed at the base's level.
+# and idle for the first 10k critic updates) on REDQ's ensemble. The REDQ / RLPD defaults of findjax.rl.config
+# (a learned temperature, entropy in the backup, actor at the critic's 3e-4) and faster actors collapsed the base
+# policy on the H100 (fifth session, experiments/RESULTS.md, "Training"): mean success 0.58 -> 0.2-0.33 within
+# 0.2-1.3M online steps; these stayed at the base's level.
 RESIDUAL_LEARNER = dict(fixed_std=0.05, learn_temperature=False, backup_entropy=False)
 RESIDUAL_HPARAMS = dict(actor_lr=1e-6, actor_warmup=10_000, init_temperature=1e-6)
 # The gpu preset's actor on top of them (seventeenth session, RESULTS.md "Training" section 8, CPU, one seed): the
