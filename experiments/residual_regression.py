@@ -41,12 +41,11 @@ from findjax.policy.base import Imperfection, make_base_policy
 from findjax.rl import adam as adam_lib
 from findjax.rl import encoders as E
 from findjax.rl import networks
-from findjax.sim import layout as L
 from findjax.rl.redq import make_learner
+from findjax.sim import layout as L
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.run import resolve_run
-
 
 INPUTS = ("actor", "actor+rel")
 

@@ -266,6 +266,11 @@ def test_residual_regression_scores_and_inputs():
     test = {"task": np.asarray([0, 1]), "target": tgt[[0, 2]]}  # x: 1 (task 0), -1 (task 1); mean 0, SS = 2
     # predictions 2 and 0: squared errors 1 + 1 = 2 against a total sum of squares of 2 -> R^2 = 0
     assert abs(mod.per_task_mean_r2(train, test)) < 1e-6
+    exact = {"task": np.asarray([0, 1]), "target": np.zeros((2, 8), np.float32)}
+    exact["target"][:, 0] = [2.0, 0.0]  # exactly the task means: R^2 = 1
+    assert abs(mod.per_task_mean_r2(train, exact) - 1.0) < 1e-6
+    exact["target"][:, 0] = [0.0, 2.0]  # the means swapped: errors 2 + 2 squared = 8 against SS 2 -> R^2 = -3
+    assert abs(mod.per_task_mean_r2(train, exact) + 3.0) < 1e-6
     learner = make_learner(resolve_run("cpu").train.learner)
     lang_p = learner.init(jax.random.PRNGKey(0)).params.lang
     rng = np.random.default_rng(0)
