@@ -55,12 +55,12 @@ for sec in "$@"; do
     train)
       run ${TRAIN_LIMIT:-540} train python3 -m findjax.cli train --preset gpu --out "$OUT/train" ;;
     sweep)       # findjax sweep --preset gpu with SWEEP_ARGS (variants, overrides, --time-budget); back as $OUT/sweep.tgz
-      rm -rf /tmp/sweep
+      case " ${SWEEP_ARGS:-} " in *" --resume "*) ;; *) rm -rf /tmp/sweep ;; esac
       run ${SWEEP_LIMIT:-400} sweep python3 -m findjax.cli sweep --preset gpu --out /tmp/sweep ${SWEEP_ARGS:-}
       tar czf "$OUT/sweep.tgz" -C /tmp --exclude=checkpoints sweep && ls -l "$OUT/sweep.tgz" ;;
     study)       # the paper's study (experiments/study.py), 3 variants x 5 seeds in one program; the run folder
                  # (less its checkpoints) comes back as one archive, $OUT/study.tgz
-      rm -rf /tmp/study
+      case " ${STUDY_ARGS:-} " in *" --resume "*) ;; *) rm -rf /tmp/study ;; esac  # a resumed study keeps its folder
       run ${STUDY_LIMIT:-560} study python3 experiments/study.py ${STUDY:-ablation} --preset gpu --seeds ${SEEDS:-5} \
           --out /tmp/study --no-figures ${STUDY_ARGS:-}
       tar czf "$OUT/study.tgz" -C /tmp --exclude=checkpoints study && ls -l "$OUT/study.tgz" ;;
