@@ -96,6 +96,30 @@ def test_a_shared_trainer_must_fit_the_run(trainer, tmp_path):
     assert not any((tmp_path / d).exists() for d in "abc")
 
 
+def test_evaluations_pair_variants_on_the_seed_index():
+    """The final and the checkpoint evaluations key a member by its seed index, as training's evaluations do, so
+    variants of one seed are evaluated on the same layouts (a paired comparison) and the seeds on different ones."""
+    import jax
+
+    from findjax.train import run
+
+    class Seen(Exception):
+        pass
+
+    class Keys:
+        def evaluate(self, keys, params, hp):
+            self.keys = np.asarray(keys)
+            raise Seen
+
+    rows = [{"variant": v, "seed_index": j} for v in ("full", "no_gate") for j in range(2)]
+    t = Keys()
+    with pytest.raises(Seen):
+        run.evaluate_members(None, rows, None, None, rollouts=2, seed=7, trainer=t)
+    want = [np.asarray(jax.random.fold_in(jax.random.PRNGKey(7), j)) for j in (0, 1, 0, 1)]
+    np.testing.assert_array_equal(t.keys, np.stack(want))
+    assert not np.array_equal(t.keys[0], t.keys[1])
+
+
 def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
     """A deadline already passed: two chunks run (the first one's time is mostly its compile, so the second is
     the first whose time can be judged), a checkpoint is written at the stop, the final evaluation (here the run's

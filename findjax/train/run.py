@@ -50,7 +50,7 @@ from findjax.train.fused import make_train
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
 INIT_STREAM, CHUNK_STREAM, EVAL_STREAM, DEMO_STREAM = 0, 1, 2, 3
-EVAL_SEED = 12345  # keys of the final and the checkpoint evaluations (member i: fold_in(PRNGKey(EVAL_SEED), i))
+EVAL_SEED = 12345  # keys of the final and checkpoint evaluations (seed index j: fold_in(PRNGKey(EVAL_SEED), j))
 
 
 def _stack(trees):
@@ -464,12 +464,14 @@ def run(
 def evaluate_members(res: Resolved, rows: list[dict], hp: Hparams, params, rollouts: int, seed: int = EVAL_SEED,
                      trainer: Trainer | None = None) -> list[dict]:
     """Independent evaluation of every member's policy ``params`` (stacked over members): per-task and mean oracle
-    success over ``rollouts`` fresh-layout episodes per task, keys from ``seed`` (member i: ``fold_in(seed, i)``).
+    success over ``rollouts`` fresh-layout episodes per task, keys from ``seed`` (a member of seed index j:
+    ``fold_in(seed, j)``, so variants are evaluated on the same layouts, as during training).
     Compiles its own evaluator unless ``trainer`` (built with that many rollouts) is given."""
     if trainer is None:
         res = res._replace(run=dataclasses.replace(res.run, eval_rollouts=int(rollouts)))
         trainer = Trainer(res, len(rows))
-    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(len(rows)))
+    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
+        jnp.asarray([r["seed_index"] for r in rows]))
     r = trainer.evaluate(ev_keys, params, hp)
     rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
     return [{**row, "mean_success": float(rates[i].mean()),
