@@ -470,9 +470,7 @@ def evaluate_members(res: Resolved, rows: list[dict], hp: Hparams, params, rollo
     if trainer is None:
         res = res._replace(run=dataclasses.replace(res.run, eval_rollouts=int(rollouts)))
         trainer = Trainer(res, len(rows))
-    ev_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
-        jnp.asarray([r["seed_index"] for r in rows]))
-    r = trainer.evaluate(ev_keys, params, hp)
+    r = trainer.evaluate(_member_keys(seed, rows), params, hp)
     rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
     return [{**row, "mean_success": float(rates[i].mean()),
              "success": {NAMES[t]: float(rates[i][t]) for t in range(8)},
