@@ -3,6 +3,7 @@ import importlib.util
 import pathlib
 
 import numpy as np
+import pytest
 
 from findjax.sim import layout as L
 from findjax.sim import rotations as rot
@@ -298,3 +299,21 @@ def test_residual_regression_scores_and_inputs():
     assert float(losses[-1]) < 0.1 * float(losses[0])
     s = mod.score(predict, ap, lang_p, {k: np.asarray(v) for k, v in rows.items()})
     assert s["r2_pos"] > 0.9 and s["mse"] < s["zero_mse"]
+
+
+def test_paired_eval_tables_by_hand():
+    """experiments/paired_eval.py (RESULTS.md's across-seed intervals): hand-worked means and t intervals."""
+    mod = _load("paired_eval")
+    m, h = mod.mean_ci([0.6, 0.8])  # sd 0.1414, standard error 0.1, t(1) = 12.706
+    assert m == pytest.approx(0.7) and h == pytest.approx(1.2706, rel=1e-4)
+    assert np.isnan(mod.mean_ci([0.5])[1])
+    recs = [{"variant": "full", "seed_index": s, "online_steps": 0, "mean_success": v} for s, v in ((1, 0.8), (0, 0.6))]
+    assert mod.evals_table(recs)[-1] == "| full | 0 | 0.600, 0.800 | 0.700 | +- 1.271 |"
+    mem = lambda vals: [{"variant": "full", "seed_index": s, "mean_success": v} for s, v in enumerate(vals)]  # noqa: E731
+    a, b = {"checkpoint_chunk": 7, "members": mem([0.7, 0.8])}, {"checkpoint_chunk": 7, "members": mem([0.5, 0.7])}
+    # differences +20 and +10 points: mean 15, sd 7.071, standard error 5 -> +- 63.5
+    assert mod.paired_table(a, b)[-1] == "| full | mean, 95 % interval | 0.750 +- 0.635 | 0.600 +- 1.271 | +15.0 +- 63.5 |"
+    with pytest.raises(ValueError, match="different checkpoints"):
+        mod.paired_table(a, {**b, "checkpoint_chunk": 6})
+    with pytest.raises(ValueError, match="same seeds"):
+        mod.paired_table(a, {**b, "members": mem([0.5])})
