@@ -71,6 +71,19 @@ def main(argv=None):
             for sc in (float(x) for x in a.scales.split(",")):
                 runs.append(("base" if sc == 1.0 else f"base_x{sc:g}", a.episodes,
                              lambda key, sc=sc: ev_s(key, sc), scaled(Imperfection(), sc), a.repeats))
+    def record(which, episodes, outs, imp, repeats, dt, t_first):
+        out = jax.tree.map(lambda *x: np.concatenate(x, axis=1), *outs)
+        rate, mean = success_rates(out)
+        res[which] = {"episodes_per_task": episodes * len(outs), "batches": len(outs), "batches_planned": repeats,
+                      "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
+                      "feasible": np.asarray(out.feasible).sum(1).tolist(),
+                      "mean_length": np.asarray(out.length).mean(1).round(1).tolist(),
+                      "wall_s (compile + run)": round(dt, 1),
+                      "wall_s first batch (compile + run)": round(t_first, 1), "imperfection": _json_imp(imp)}
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:  # after every batch, so a run cut short keeps every batch that finished
+            json.dump(res, f, indent=1)
+
     for which, episodes, ev, imp, repeats in runs:
         t0 = time.perf_counter()
         outs = []
@@ -79,19 +92,11 @@ def main(argv=None):
             outs.append(jax.device_get(o))
             if r == 0:
                 t_first = time.perf_counter() - t0
-        out = jax.tree.map(lambda *x: np.concatenate(x, axis=1), *outs)
-        dt = time.perf_counter() - t0
-        rate, mean = success_rates(out)
-        res[which] = {"episodes_per_task": episodes * repeats, "batches": repeats, "per_task": [round(float(r), 4) for r in rate], "mean": round(mean, 4),
-                      "feasible": np.asarray(out.feasible).sum(1).tolist(),
-                      "mean_length": np.asarray(out.length).mean(1).round(1).tolist(),
-                      "wall_s (compile + run)": round(dt, 1),
-                      "wall_s first batch (compile + run)": round(t_first, 1), "imperfection": _json_imp(imp)}
+            record(which, episodes, outs, imp, repeats, time.perf_counter() - t0, t_first)
+            if repeats > 1 and r + 1 < repeats:
+                print(f"{which}: batch {r + 1}/{repeats}, mean so far {res[which]['mean']:.4f} "
+                      f"({time.perf_counter() - t0:.0f} s)", flush=True)
         print(which, json.dumps(res[which]), flush=True)
-        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        with open(a.out, "w") as f:  # after every run, so a run cut short keeps what finished
-            json.dump(res, f, indent=1)
-
 
 if __name__ == "__main__":
     main()
