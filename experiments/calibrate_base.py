@@ -98,5 +98,6 @@ def main(argv=None):
                       f"({time.perf_counter() - t0:.0f} s)", flush=True)
         print(which, json.dumps(res[which]), flush=True)
 
+
 if __name__ == "__main__":
     main()
