@@ -49,9 +49,11 @@ for sec in "$@"; do
           --expert-episodes ${EXPERT_EPISODES:-1024} \
           --repeats ${REPEATS:-1} --expert-repeats ${EXPERT_REPEATS:-4} --scales ${SCALES:-1} \
           --which ${CAL_WHICH:-expert,base} --out "$OUT/base_policy.json" ;;
-    reset_free)  # the persistent loop, 1024 workspaces x 50 episodes (RF_WORKSPACES, RF_BUDGET: comma lists, one per policy)
+    reset_free)  # the persistent loop, 1024 workspaces x 50 episodes (RF_WORKSPACES, RF_BUDGET: comma lists, one per policy;
+                 # RF_ARGS e.g. "--sampler uniform --min-per-task 1000" for the base policy's in-loop success on every task)
       run ${RF_LIMIT:-300} reset_free python3 experiments/reset_free.py --workspaces ${RF_WORKSPACES:-1024} --episodes ${RF_EPISODES:-50} \
-          --policy ${RF_POLICY:-expert,base} --max-chunks ${RF_MAX_CHUNKS:-100} --time-budget ${RF_BUDGET:-inf} --out "$OUT/reset_free.json" ;;
+          --policy ${RF_POLICY:-expert,base} --max-chunks ${RF_MAX_CHUNKS:-100} --time-budget ${RF_BUDGET:-inf} ${RF_ARGS:-} \
+          --out "$OUT/reset_free.json" ;;
     train)
       run ${TRAIN_LIMIT:-540} train python3 -m findjax.cli train --preset gpu --out "$OUT/train" ;;
     sweep)       # findjax sweep --preset gpu with SWEEP_ARGS (variants, overrides, --time-budget); back as $OUT/sweep.tgz

@@ -10,6 +10,14 @@ workspace's first ``--episodes`` episodes are kept (so every workspace counts th
 Table-1 autonomy statistics (intervention ratio beside the paper's 6.58 %), interventions by category, the
 oracle's per-task success inside the loop with episode counts, and throughput (env-steps/s and episodes/s over the
 chunks after the first, which compiles).
+
+``--sampler uniform`` runs the loop with the "no curriculum" sampler (uniform over the feasible tasks). The
+curriculum spends its episodes where the policy fails, so a task that is seldom reachable and seldom failed
+(unstack, for a base policy that seldom stacks) gets few episodes in a run of any practical length; to measure a
+policy inside the loop on every task, ``--min-per-task N`` runs until every task has ``N`` judged episodes (or the
+budget runs out) and keeps every finished episode (workspaces then differ in their counts; the Table-1 statistics
+take each workspace's run as it stands). The JSON is rewritten after every chunk, so a run cut short keeps its
+chunks.
 """
 from __future__ import annotations
 
@@ -30,11 +38,13 @@ from findjax.tasks import NAMES
 
 
 def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, seed: int, max_chunks: int,
-               time_budget: float = float("inf")) -> dict:
+               time_budget: float = float("inf"), sampler: str = "curriculum", min_per_task: int = 0,
+               on_chunk=None) -> dict:
+    """One policy's reset-free run; ``on_chunk(result)``, if given, receives the result so far after every chunk."""
     imp = Imperfection.perfect() if which == "expert" else Imperfection()
     reset, act = make_base_policy(imp)
     init, step = make_loop(ws, W, reset, act)
-    params = LoopParams()
+    params = LoopParams(use_curriculum=jax.numpy.bool_(sampler == "curriculum"))
 
     @jax.jit
     def start(key):
@@ -51,6 +61,7 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
     st = start(jax.random.fold_in(key, 0))
     recs = {k: [] for k in ("workspace", "step", "task", "success", "intervention", "category", "length")}
     times, t_total, n = [], 0.0, 0
+    run = dict(which=which, W=W, episodes=episodes, chunk=chunk, imp=imp, sampler=sampler, min_per_task=min_per_task)
     while True:
         t0 = time.perf_counter()
         st, (ended, task, succ, interv, cat, length) = run_chunk(st, jax.random.fold_in(key, n + 1))
@@ -66,35 +77,52 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
             recs[name].append(np.asarray(arr)[ti, wi])
         n += 1
         done_per_ws = np.asarray(st.episodes)
+        per_task = np.bincount(np.concatenate(recs["task"]), minlength=8)
         print(f"[{which}] chunk {n}: {dt:.1f} s, episodes per workspace min {done_per_ws.min()} "
-              f"mean {done_per_ws.mean():.1f}", flush=True)
-        # stop when every workspace is through, or before a chunk that would pass the time budget (the run is then
-        # reported with "complete": false and each workspace's episodes so far)
-        if done_per_ws.min() >= episodes or n >= max_chunks or t_total + times[-1] > time_budget:
+              f"mean {done_per_ws.mean():.1f}, per task min {per_task.min()}", flush=True)
+        through = per_task.min() >= min_per_task if min_per_task else done_per_ws.min() >= episodes
+        # stop when every workspace (with min_per_task: every task) is through, or before a chunk that would pass the
+        # time budget (the run is then reported with "complete": false and what finished so far)
+        last = through or n >= max_chunks or t_total + times[-1] > time_budget
+        if last:
             break
+        if on_chunk is not None:
+            on_chunk(_summarise(ws, recs, times, n, **run)[0])
+    res, stats = _summarise(ws, recs, times, n, **run)
+    print(format_table(stats, title=f"{which}, {W} workspaces, {sampler} sampler"), flush=True)
+    return res
+
+
+def _summarise(ws, recs, times, n, which, W, episodes, chunk, imp, sampler, min_per_task):
     r = {k: np.concatenate(v) for k, v in recs.items()}
-    # each workspace's first `episodes` episodes, in time order
+    # each workspace's episodes in time order: its first `episodes`, or with min_per_task all of them
     order = np.lexsort((r["step"], r["workspace"]))
     r = {k: v[order] for k, v in r.items()}
     idx_in_ws = np.arange(len(order)) - np.searchsorted(r["workspace"], r["workspace"], side="left")
-    keep = idx_in_ws < episodes
-    r = {k: v[keep] for k, v in r.items()}
-    idx_in_ws = idx_in_ws[keep]
-    complete = int(np.bincount(r["workspace"], minlength=W).min()) >= episodes
+    if not min_per_task:
+        keep = idx_in_ws < episodes
+        r = {k: v[keep] for k, v in r.items()}
+        idx_in_ws = idx_in_ws[keep]
+    per_task_n = np.bincount(r["task"], minlength=8)
+    if min_per_task:
+        complete = bool(per_task_n.min() >= min_per_task)
+    else:
+        complete = int(np.bincount(r["workspace"], minlength=W).min()) >= episodes
 
     stats = autonomy_stats(r["intervention"], np.where(r["intervention"], r["category"], -1),
                            workspace=r["workspace"], episode_index=idx_in_ws, steps=r["length"],
                            seconds_per_step=ws.config.ctrl_dt)
-    per_task_n = np.bincount(r["task"], minlength=8)
     per_task_s = np.bincount(r["task"], weights=r["success"].astype(float), minlength=8)
     rate = np.where(per_task_n > 0, per_task_s / np.maximum(per_task_n, 1), np.nan)
     later = times[1:] if len(times) > 1 else times
     steps_timed = W * chunk * len(later)
     eps_timed = sum(len(w) for w in recs["workspace"][1:]) if len(times) > 1 else len(order)
     res = {
-        "policy": which, "workspaces": W, "episodes_per_workspace": episodes, "complete": complete,
+        "policy": which, "workspaces": W, "sampler": sampler,
+        "episodes_per_workspace": None if min_per_task else episodes, "min_per_task": min_per_task or None,
+        "complete": complete,
         "chunks": n, "chunk_steps": chunk, "first_chunk_s (compile + run)": round(times[0], 1),
-        "wall_s": round(t_total, 1),
+        "wall_s": round(sum(times), 1),
         "env_steps_per_s": round(steps_timed / sum(later)), "episodes_per_s": round(eps_timed / sum(later), 1),
         "autonomy": stats.as_dict(), "paper_intervention_ratio": PAPER_TABLE1["intervention_ratio"],
         "in_loop_success": {NAMES[t]: {"episodes": int(per_task_n[t]), "success": None if np.isnan(rate[t])
@@ -103,8 +131,7 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
         "episode_weighted_success": round(float(r["success"].mean()), 4) if len(r["success"]) else None,
         "imperfection": imp._asdict(),
     }
-    print(format_table(stats, title=f"{which}, {W} workspaces x {episodes} episodes"), flush=True)
-    return res
+    return res, stats
 
 
 def main(argv=None):
@@ -117,12 +144,19 @@ def main(argv=None):
     p.add_argument("--time-budget", default="inf",
                    help="seconds of chunks per policy (comma-separated, one per --policy, or one for all): no chunk "
                         "starts that would end past it; an incomplete run is reported as such")
+    p.add_argument("--sampler", default="curriculum", choices=("curriculum", "uniform"),
+                   help="the performance-aware curriculum (shared history, K = 20) or uniform over feasible tasks")
+    p.add_argument("--min-per-task", type=int, default=0,
+                   help="run until every task has this many judged episodes (keeping all of them) instead of until "
+                        "every workspace has --episodes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "reset_free.json"))
     a = p.parse_args(argv)
     policies = a.policy.split(",")
     if not set(policies) <= {"expert", "base"}:
         p.error(f"--policy: {a.policy!r}; the policies are expert and base")
+    if a.min_per_task < 0:
+        p.error(f"--min-per-task: {a.min_per_task}; give a count >= 0 (0: run until every workspace has --episodes)")
 
     def per_policy(flag, text, kind, low):
         try:
@@ -137,12 +171,20 @@ def main(argv=None):
     budgets = per_policy("--time-budget", a.time_budget, float, 0)
     ws = Workspace()
     res = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__}
-    for which, W, budget in zip(policies, sizes, budgets):
-        res[which] = run_policy(ws, which, W, a.episodes, a.chunk, a.seed, a.max_chunks, budget)
-        print(which, json.dumps({k: v for k, v in res[which].items() if k != "imperfection"}), flush=True)
-        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        with open(a.out, "w") as f:
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+
+    def write(which, r):
+        res[which] = r
+        tmp = a.out + ".tmp"
+        with open(tmp, "w") as f:
             json.dump(res, f, indent=1)
+        os.replace(tmp, a.out)  # a run cut short leaves the last whole file
+
+    for which, W, budget in zip(policies, sizes, budgets):
+        r = run_policy(ws, which, W, a.episodes, a.chunk, a.seed, a.max_chunks, budget, a.sampler, a.min_per_task,
+                       on_chunk=lambda r, which=which: write(which, r))
+        write(which, r)
+        print(which, json.dumps({k: v for k, v in r.items() if k != "imperfection"}), flush=True)
 
 
 if __name__ == "__main__":

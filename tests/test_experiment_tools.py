@@ -160,7 +160,8 @@ def test_reset_free_arguments_are_checked_before_anything_runs(capsys):
     rf = _load("reset_free")
     for argv, flag in ((["--workspaces", "4,2,1"], "--workspaces"), (["--workspaces", "four"], "--workspaces"),
                        (["--time-budget", "0"], "--time-budget"), (["--time-budget", "nan"], "--time-budget"),
-                       (["--policy", "expert,oracle"], "--policy")):
+                       (["--policy", "expert,oracle"], "--policy"), (["--sampler", "greedy"], "--sampler"),
+                       (["--min-per-task", "-1"], "--min-per-task")):
         with pytest.raises(SystemExit) as e:
             rf.main(argv)
         assert e.value.code == 2
