@@ -17,7 +17,8 @@ curriculum spends its episodes where the policy fails, so a task that is seldom 
 policy inside the loop on every task, ``--min-per-task N`` runs until every task has ``N`` judged episodes (or the
 budget runs out) and keeps every finished episode (workspaces then differ in their counts; the Table-1 statistics
 take each workspace's run as it stands). The JSON is rewritten after every chunk, so a run cut short keeps its
-chunks.
+chunks. ``--pool A.json B.json ...`` runs nothing: it pools the named runs of ``--policy`` (e.g. seeds run side by
+side) into per-task in-loop success with standard errors and the intervention ratio.
 """
 from __future__ import annotations
 
@@ -134,6 +135,41 @@ def _summarise(ws, recs, times, n, which, W, episodes, chunk, imp, sampler, min_
     return res, stats
 
 
+def pool(results: list[dict]) -> dict:
+    """Pool runs of one policy: per-task episodes and success, the mean over tasks with its standard error (binomial,
+    tasks independent), interventions by category and their ratio."""
+    n = np.zeros(8)
+    k = np.zeros(8)
+    cats = np.zeros(4, int)
+    for r in results:
+        for t, name in enumerate(NAMES):
+            e = r["in_loop_success"][name]
+            n[t] += e["episodes"]
+            k[t] += round(e["episodes"] * (e["success"] or 0.0))  # the JSON rounds rates to 4 places
+        cats += np.asarray(r["autonomy"]["by_category"], int)
+    if (n == 0).any():
+        raise ValueError(f"pool: no episodes of {[NAMES[t] for t in np.flatnonzero(n == 0)]}")
+    p = k / n
+    episodes = int(n.sum())
+    return {"runs": len(results), "episodes": episodes,
+            "per_task": {NAMES[t]: {"episodes": int(n[t]), "success": float(p[t]),
+                                    "stderr": float(np.sqrt(p[t] * (1 - p[t]) / n[t]))} for t in range(8)},
+            "mean_over_tasks": float(p.mean()), "mean_stderr": float(np.sqrt((p * (1 - p) / n).sum()) / 8),
+            "episode_weighted_success": float(k.sum() / episodes),
+            "interventions": int(cats.sum()), "by_category": cats.tolist(),
+            "intervention_ratio": float(cats.sum() / episodes)}
+
+
+def _print_pool(pooled: dict):
+    print(f"| task | episodes | success | standard error |\n|---|---:|---:|---:|")
+    for name, e in pooled["per_task"].items():
+        print(f"| {name} | {e['episodes']:,} | {100 * e['success']:.1f} % | {100 * e['stderr']:.1f} |")
+    print(f"| mean over tasks | {pooled['episodes']:,} | {100 * pooled['mean_over_tasks']:.1f} % | "
+          f"{100 * pooled['mean_stderr']:.1f} |")
+    print(f"interventions {pooled['interventions']} ({100 * pooled['intervention_ratio']:.2f} %), by category "
+          f"{pooled['by_category']}; episode-weighted success {100 * pooled['episode_weighted_success']:.1f} %")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workspaces", default="1024", help="one number, or one per --policy (comma-separated)")
@@ -149,12 +185,25 @@ def main(argv=None):
     p.add_argument("--min-per-task", type=int, default=0,
                    help="run until every task has this many judged episodes (keeping all of them) instead of until "
                         "every workspace has --episodes")
+    p.add_argument("--pool", nargs="+", metavar="JSON", help="pool these runs' results of --policy; run nothing")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(os.environ.get("OUT", "."), "reset_free.json"))
     a = p.parse_args(argv)
     policies = a.policy.split(",")
     if not set(policies) <= {"expert", "base"}:
         p.error(f"--policy: {a.policy!r}; the policies are expert and base")
+    if a.pool:
+        if len(policies) != 1:
+            p.error(f"--pool: name one --policy to pool, not {a.policy!r}")
+        runs = []
+        for path in a.pool:
+            with open(path) as f:
+                d = json.load(f)
+            if policies[0] not in d:
+                p.error(f"--pool: {path} has no {policies[0]!r} run")
+            runs.append(d[policies[0]])
+        _print_pool(pool(runs))
+        return
     if a.min_per_task < 0:
         p.error(f"--min-per-task: {a.min_per_task}; give a count >= 0 (0: run until every workspace has --episodes)")
 

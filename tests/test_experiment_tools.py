@@ -168,6 +168,29 @@ def test_reset_free_arguments_are_checked_before_anything_runs(capsys):
         assert flag in capsys.readouterr().err, argv
 
 
+def test_reset_free_pool_hand_worked():
+    """Two runs pooled: task 0 has 3/4 and 1/4 -> 4/8; every other task 1 of 2; interventions 1 + 2 of 20 episodes."""
+    import pytest
+
+    rf = _load("reset_free")
+
+    def run(first, episodes_first, cats):
+        per = {name: {"episodes": 2, "success": 0.5} for name in NAMES}
+        per[NAMES[0]] = {"episodes": episodes_first, "success": first}
+        return {"in_loop_success": per, "autonomy": {"by_category": cats}}
+
+    pooled = rf.pool([run(0.75, 4, [1, 0, 0, 0]), run(0.25, 4, [0, 0, 1, 1])])
+    assert pooled["episodes"] == 8 + 2 * 7 * 2 and pooled["interventions"] == 3
+    assert pooled["per_task"][NAMES[0]] == {"episodes": 8, "success": 0.5, "stderr": pytest.approx(np.sqrt(0.25 / 8))}
+    assert pooled["mean_over_tasks"] == pytest.approx(0.5)
+    assert pooled["mean_stderr"] == pytest.approx(np.sqrt(0.25 / 8 + 7 * 0.25 / 4) / 8)
+    assert pooled["intervention_ratio"] == pytest.approx(3 / 36) and pooled["by_category"] == [1, 0, 1, 1]
+    empty = run(0.5, 4, [0, 0, 0, 0])
+    empty["in_loop_success"][NAMES[3]] = {"episodes": 0, "success": None}
+    with pytest.raises(ValueError, match=NAMES[3]):
+        rf.pool([empty])
+
+
 def test_loop_failures_trace_explainers(capsys):
     """``--trace``'s readers: the waypoint timeline (index:steps, ``*`` at ``max_wp_steps``), the hang that knocked
     the mug over (the step and waypoint where the mug first moved 5 mm, the site in the mug's frame), and the
