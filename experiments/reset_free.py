@@ -161,7 +161,7 @@ def pool(results: list[dict]) -> dict:
 
 
 def _print_pool(pooled: dict):
-    print(f"| task | episodes | success | standard error |\n|---|---:|---:|---:|")
+    print("| task | episodes | success | standard error |\n|---|---:|---:|---:|")
     for name, e in pooled["per_task"].items():
         print(f"| {name} | {e['episodes']:,} | {100 * e['success']:.1f} % | {100 * e['stderr']:.1f} |")
     print(f"| mean over tasks | {pooled['episodes']:,} | {100 * pooled['mean_over_tasks']:.1f} % | "
