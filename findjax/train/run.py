@@ -22,6 +22,7 @@ program, so a 3-variant x 5-seed study is one compiled chunk. Seed i of every va
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -92,6 +93,20 @@ def resolve_run(preset: str = "cpu", overrides: Mapping | Sequence[str] | None =
     return resolve(preset, overrides)
 
 
+def _over_members(f):
+    """``f`` over a leading member axis of size one: ``f`` on every argument's only member, its outputs given the
+    axis back. The same computation as ``jax.vmap(f)`` on one member, traced without vmap's batching pass, which
+    re-traces every equation of the program: tracing tests/tiny_run.py's evaluator went 50.6 -> 23.9 s and its
+    chunk 30.4 -> 15.6 s on 2 CPU cores (twenty-second session; their XLA compiles, 53-62 s and 72 s, unchanged)."""
+
+    @functools.wraps(f)
+    def one(*args):
+        out = f(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
+
+
 class Trainer:
     """The compiled programs of one run (shared by runs of the same static configuration, e.g. in tests)."""
 
@@ -103,8 +118,9 @@ class Trainer:
         self.cfg, self.run_cfg, self.S, self.eval_horizon = cfg, res.run, num_members, eval_horizon
         self.ws = ws = Workspace(cfg.sim)
         init, chunk = make_train(cfg, ws)
-        self.init = jax.jit(jax.vmap(init))
-        self.chunk = jax.jit(jax.vmap(chunk), donate_argnums=0)
+        over = _over_members if num_members == 1 else jax.vmap
+        self.init = jax.jit(over(init))
+        self.chunk = jax.jit(over(chunk), donate_argnums=0)
         learner = make_learner(cfg.learner)
         policy = make_residual_policy(learner)
         self.base_policy = base_reset, base_act = make_base_policy(cfg.imperfection)
@@ -117,7 +133,7 @@ class Trainer:
         if res.run.eval_rollouts > 0:
             evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn,
                                       horizon=eval_horizon)
-            self.evaluate = jax.jit(jax.vmap(evaluate))
+            self.evaluate = jax.jit(over(evaluate))
         window = cfg.window
         self.curriculum_from = jax.jit(jax.vmap(
             lambda s, f: C.init_from_outcomes(s, f, num_scopes=cfg.num_workspaces if cfg.per_workspace_history
