@@ -83,6 +83,29 @@ def test_existing_run_folder_is_not_overwritten(reference):
         run.run("cpu", TINY, out=str(out), quiet=True)
 
 
+def test_one_member_runs_the_vmapped_computation():
+    """A run of one member skips the outer vmap (run._over_members): the same outputs as jax.vmap over a member
+    axis of one, for pytree arguments with an absent (None) one, a leading axis given back on every output leaf."""
+    import jax
+    import jax.numpy as jnp
+
+    from findjax.train import run
+
+    def f(state, key, extra):
+        assert extra is None
+        x = state["x"] @ state["w"] + jax.random.normal(key, (3,))
+        return {"y": x, "s": jnp.sum(x)}, state["w"].T
+
+    k = jax.random.split(jax.random.PRNGKey(0), 2)
+    args = ({"x": jax.random.normal(k[0], (1, 4)), "w": jax.random.normal(k[1], (1, 4, 3))},
+            jax.random.split(jax.random.PRNGKey(1), 1), None)
+    got, want = jax.jit(run._over_members(f))(*args), jax.jit(jax.vmap(f))(*args)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert a.shape == b.shape and a.shape[0] == 1
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
 def test_a_shared_trainer_must_fit_the_run(trainer, tmp_path):
     """A trainer passed in (tests share one) is checked against the run: its evaluator's size, its members."""
     from findjax.train import run
