@@ -149,8 +149,8 @@ def scene_features(r: dict) -> dict:
     in_region = (pc[:, 0] >= 0.33) & (pc[:, 0] <= 0.53) & (pc[:, 1] >= -0.08) & (pc[:, 1] <= 0.12)
     d_cubes = np.linalg.norm(pc[:, :2] - po[:, :2], axis=-1)
     d_mug = np.linalg.norm(pc[:, :2] - pm[:, :2], axis=-1)
-    yaw_m = np.degrees(np.arctan2(2 * (z[:, 17] * z[:, 20] + z[:, 18] * z[:, 19]),
-                                  1 - 2 * (z[:, 19] ** 2 + z[:, 20] ** 2)))
+    qw, qx, qy, qz = z[:, L.MUG_QUAT].T
+    yaw_m = np.degrees(np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy ** 2 + qz ** 2)))
     drawer = z[:, L.DRAWER_OPENING]
     cube = {
         "cube on the table outside the fresh region": c_on_table & ~in_region,
