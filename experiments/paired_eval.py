@@ -6,7 +6,10 @@
 With ``--evals``: per variant and online step, each seed's mean success, the mean over seeds and the half-width of
 the 95 % interval (Student t over seeds). With two ``findjax eval`` JSON files of one checkpoint (e.g. as trained,
 and with ``--set hparams.residual_scale=0`` on the same layouts): per variant, each seed's pair, both means with
-their intervals and the paired difference's mean and interval, in points.
+their intervals and the paired difference's mean and interval, in points. With ``--final`` (a study's
+final_eval.json): every variant against the first (full FIND), paired by seed on the same layouts, and each
+variant's per-task mean over seeds; with ``--metrics`` (its metrics.jsonl): per variant, the range over seeds of
+the last chunk's episodes, intervention ratio and gate-open fraction.
 """
 from __future__ import annotations
 
@@ -66,11 +69,63 @@ def paired_table(a: dict, b: dict) -> list[str]:
     return lines
 
 
+def variants_table(final: dict) -> list[str]:
+    """Every variant of ``final``'s members against the first variant, paired by seed index, in points; then each
+    variant's per-task success, the mean over its seeds."""
+    by = _by_variant(final["members"])
+    names = list(by)
+    ref = by[names[0]]
+    lines = [f"| variant | mean, 95 % interval | against {names[0]}, paired (points) | per seed |",
+             "|---|---:|---:|---|"]
+    for v in names:
+        seeds = sorted(by[v])
+        if set(seeds) != set(ref):
+            raise ValueError(f"variant {v!r}: not the same seeds as {names[0]!r}")
+        x = np.array([by[v][s] for s in seeds])
+        (m, h), (md, hd) = mean_ci(x), mean_ci(100 * (x - np.array([ref[s] for s in seeds])))
+        lines.append(f"| {v} | {m:.3f} +- {h:.3f} | {md:+.1f} +- {hd:.1f} | "
+                     f"{', '.join(f'{y:.3f}' for y in x)} |")
+    tasks = list(final["members"][0]["success"])
+    lines += ["", "| variant | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+    for v in names:
+        rows = [m["success"] for m in final["members"] if m["variant"] == v]
+        lines.append(f"| {v} | " + " | ".join(f"{np.mean([r[t] for r in rows]):.2f}" for t in tasks) + " |")
+    return lines
+
+
+def loop_table(records) -> list[str]:
+    """Per variant, min-max over its members of the last record's episodes, interventions per episode and
+    ``gate_open`` (the fraction of the last chunk's steps that executed a corrected action)."""
+    last = {}
+    for r in records:
+        last[int(r["member"])] = r
+    by: dict[str, list[tuple[float, float, float]]] = {}
+    for r in last.values():
+        iv = sum(v for k, v in r.items() if k.startswith("interventions/"))
+        by.setdefault(r["variant"], []).append((r["episodes"], iv / max(r["episodes"], 1), r["gate_open"]))
+    lines = ["| variant | episodes per member | interventions | gate open |", "|---|---:|---:|---:|"]
+    for v, x in by.items():
+        a = np.array(x, float)
+        lines.append(f"| {v} | {a[:, 0].min():.0f}-{a[:, 0].max():.0f} | {100 * a[:, 1].min():.1f}-"
+                     f"{100 * a[:, 1].max():.1f} % | {a[:, 2].min():.2f}-{a[:, 2].max():.2f} |")
+    return lines
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("evals_json", nargs="*", help="two `findjax eval` JSON outputs of one checkpoint")
     p.add_argument("--evals", help="a run's evals.jsonl")
+    p.add_argument("--final", help="a study's final_eval.json: variants paired against the first, per task")
+    p.add_argument("--metrics", help="a run's metrics.jsonl: episodes, interventions, gate open per variant")
     a = p.parse_args(argv)
+    if a.final:
+        with open(a.final) as f:
+            print("\n".join(variants_table(json.load(f))))
+    if a.metrics:
+        if a.final:
+            print()
+        with open(a.metrics) as f:
+            print("\n".join(loop_table([json.loads(line) for line in f if line.strip()])))
     if a.evals:
         with open(a.evals) as f:
             print("\n".join(evals_table([json.loads(line) for line in f if line.strip()])))
@@ -82,8 +137,8 @@ def main(argv=None) -> int:
             with open(path) as f:
                 docs.append(json.load(f))
         print("\n".join(paired_table(*docs)))
-    if not a.evals and not a.evals_json:
-        p.error("nothing to read: give --evals or two evaluation files")
+    if not (a.evals or a.evals_json or a.final or a.metrics):
+        p.error("nothing to read: give --evals, --final, --metrics or two evaluation files")
     return 0
 
 

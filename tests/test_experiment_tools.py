@@ -391,3 +391,27 @@ def test_loop_failures_replay_table_and_pooled_files(tmp_path, capsys):
     np.testing.assert_array_equal(pooled["workspace"], [0, 1, 1, 2, 4])
     np.testing.assert_array_equal(pooled["task"], [0, 1, 2, 0, 1])
     assert "trace_z" not in pooled
+
+
+def test_paired_eval_study_variants_and_loop_by_hand():
+    """paired_eval.py --final / --metrics (RESULTS.md's study tables): variants paired by seed against the first,
+    per-task means, and the loop's ranges, on hand-worked numbers."""
+    mod = _load("paired_eval")
+
+    def mem(v, seed, mean, a, b):
+        return {"variant": v, "seed_index": seed, "mean_success": mean, "success": {"t0": a, "t1": b}}
+
+    final = {"members": [mem("full", 0, 0.5, 0.4, 0.6), mem("full", 1, 0.7, 0.6, 0.8),
+                         mem("other", 1, 0.8, 0.7, 0.9), mem("other", 0, 0.7, 0.5, 0.9)]}
+    out = mod.variants_table(final)
+    # differences +20 and +10 points: mean +15, t(1) 12.706 x std 7.071 / sqrt 2 = 63.5
+    assert out[3] == "| other | 0.750 +- 0.635 | +15.0 +- 63.5 | 0.700, 0.800 |"
+    assert out[2].startswith("| full | 0.600 +- 1.271 | +0.0 +- 0.0 |")
+    assert out[-1] == "| other | 0.60 | 0.90 |" and out[-2] == "| full | 0.50 | 0.70 |"
+    with pytest.raises(ValueError, match="same seeds"):
+        mod.variants_table({"members": final["members"][:3]})
+    recs = [{"member": 0, "variant": "full", "episodes": 5, "interventions/a": 9, "gate_open": 0.1},
+            {"member": 0, "variant": "full", "episodes": 10, "interventions/a": 1, "interventions/b": 1,
+             "gate_open": 0.5},
+            {"member": 1, "variant": "full", "episodes": 20, "interventions/a": 1, "gate_open": 0.7}]
+    assert mod.loop_table(recs)[2] == "| full | 10-20 | 5.0-20.0 % | 0.50-0.70 |"
