@@ -78,7 +78,8 @@ def run_policy(ws: Workspace, which: str, W: int, episodes: int, chunk: int, see
             recs[name].append(np.asarray(arr)[ti, wi])
         n += 1
         done_per_ws = np.asarray(st.episodes)
-        per_task = np.bincount(np.concatenate(recs["task"]), minlength=8)
+        seen = np.concatenate(recs["task"])
+        per_task = np.bincount(seen[seen >= 0], minlength=8)  # task -1: no task was feasible, no attempt
         print(f"[{which}] chunk {n}: {dt:.1f} s, episodes per workspace min {done_per_ws.min()} "
               f"mean {done_per_ws.mean():.1f}, per task min {per_task.min()}", flush=True)
         through = per_task.min() >= min_per_task if min_per_task else done_per_ws.min() >= episodes
@@ -104,7 +105,8 @@ def _summarise(ws, recs, times, n, which, W, episodes, chunk, imp, sampler, min_
         keep = idx_in_ws < episodes
         r = {k: v[keep] for k, v in r.items()}
         idx_in_ws = idx_in_ws[keep]
-    per_task_n = np.bincount(r["task"], minlength=8)
+    tasked = r["task"] >= 0  # an episode without a task (-1) counts in the autonomy table, not per task
+    per_task_n = np.bincount(r["task"][tasked], minlength=8)
     if min_per_task:
         complete = bool(per_task_n.min() >= min_per_task)
     else:
@@ -113,7 +115,7 @@ def _summarise(ws, recs, times, n, which, W, episodes, chunk, imp, sampler, min_
     stats = autonomy_stats(r["intervention"], np.where(r["intervention"], r["category"], -1),
                            workspace=r["workspace"], episode_index=idx_in_ws, steps=r["length"],
                            seconds_per_step=ws.config.ctrl_dt)
-    per_task_s = np.bincount(r["task"], weights=r["success"].astype(float), minlength=8)
+    per_task_s = np.bincount(r["task"][tasked], weights=r["success"][tasked].astype(float), minlength=8)
     rate = np.where(per_task_n > 0, per_task_s / np.maximum(per_task_n, 1), np.nan)
     later = times[1:] if len(times) > 1 else times
     steps_timed = W * chunk * len(later)

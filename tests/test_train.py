@@ -55,6 +55,30 @@ def test_tiny_training_end_to_end(reference):
     assert int(st.env_steps[0]) == 300
 
 
+def test_chunk_episodes_leave_untasked_episodes_out_of_windows_and_counts():
+    """An episode with task -1 (nothing marked feasible, e.g. under the feasibility study's false-infeasible
+    noise) is counted on its own; the window, the per-task counts and the oracle's rate see only real tasks."""
+    from findjax.train.run import chunk_episodes
+
+    # 3 steps x 4 workspaces; ends: (0, 1) stack judged 1, (1, 0) untasked judged 0, (1, 3) stack judged 0,
+    # (2, 2) open_drawer judged 1 but the oracle says 0
+    ended = np.zeros((3, 4), bool)
+    task = np.full((3, 4), 5, np.int32)
+    judged, oracle = np.zeros((3, 4), np.float32), np.zeros((3, 4), bool)
+    for (t, w), k, j, o in [((0, 1), 2, 1, True), ((1, 0), -1, 0, False), ((1, 3), 2, 0, False),
+                            ((2, 2), 4, 1, False)]:
+        ended[t, w], task[t, w], judged[t, w], oracle[t, w] = True, k, j, o
+    task[0, 0] = -1  # a step that did not end: ignored whatever its task
+    rec, window = chunk_episodes(ended, task, judged, oracle, [0, 0, 1], k=4)
+    assert rec["episodes_this_chunk"] == 3 and rec["untasked_episodes_this_chunk"] == 1
+    assert rec["tasks_sampled"] == [0, 0, 2, 0, 1, 0, 0, 0]
+    assert rec["oracle_success_this_chunk"] == pytest.approx(1 / 3)
+    assert window == [1, 1, 0, 1]  # the last 4 of [0, 0, 1] + [1, 0, 1], in time-major order
+    none, same = chunk_episodes(ended & (task < 0), task, judged, oracle, [1], k=4)
+    assert none == {"episodes_this_chunk": 0, "untasked_episodes_this_chunk": 1,
+                    "oracle_success_this_chunk": None, "tasks_sampled": [0] * 8} and same == [1]
+
+
 def test_config_errors_name_the_field():
     cases = {
         "train.window=0": "window",

@@ -171,6 +171,27 @@ def _flat(rec: Mapping, prefix: str = "") -> dict:
 EPISODE_FIELDS = ("member", "workspace", "step", "task", "success", "reward", "intervention", "category", "steps")
 
 
+def chunk_episodes(ended: np.ndarray, task: np.ndarray, judged: np.ndarray, oracle: np.ndarray,
+                   window: list[int], k: int) -> tuple[dict, list[int]]:
+    """One member's episodes that ended in a chunk (arrays [T, W]), for its metrics record.
+
+    An episode without a task (id -1: no task was marked feasible in its start scene, so it only ran out its time
+    and led to a recovery) is counted in ``untasked_episodes_this_chunk`` and nowhere else: it is no attempt of a
+    task, so, as in the jitted curriculum update and the replay, it enters neither the rolling window (the last
+    ``k`` judged outcomes, time-major then workspace order) nor the per-task counts and success.
+    Returns (the record's fields, the new window)."""
+    t_idx, w_idx = np.nonzero(ended)  # time-major, then workspace index: the curriculum's order
+    tasks = task[t_idx, w_idx]
+    real = tasks >= 0
+    t_idx, w_idx, tasks = t_idx[real], w_idx[real], tasks[real]
+    window = (window + [int(judged[t, w] > 0.5) for t, w in zip(t_idx, w_idx)])[-k:]
+    n = len(tasks)
+    rec = {"episodes_this_chunk": int(n), "untasked_episodes_this_chunk": int((~real).sum()),
+           "oracle_success_this_chunk": float(oracle[t_idx, w_idx].mean()) if n else None,
+           "tasks_sampled": np.bincount(tasks, minlength=len(NAMES)).tolist()}
+    return rec, window
+
+
 def _save_episodes(path: pathlib.Path, m: Mapping, step0: int) -> None:
     """Every episode that ended in the chunk, one row each (all members): the run's Table-1 record.
 
@@ -412,19 +433,16 @@ def run(
         p_task, interv = h["p_task"], h["interv"]
         rec_last = []
         for i in range(S):
-            t_idx, w_idx = np.nonzero(ended[i])  # time-major, then workspace index: the curriculum's order
-            windows[i] = (windows[i] + [int(judged[i, t, w] > 0.5) for t, w in zip(t_idx, w_idx)])[-cfg.window:]
+            ep, windows[i] = chunk_episodes(ended[i], task[i], judged[i], oracle[i], windows[i], cfg.window)
             upd = np.asarray(m["updated"][i])
             lm = {k: (float(np.asarray(v[i])[upd].mean()) if upd.any() else None) for k, v in m["learner"].items()}
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"], "chunk": c,
                    "online_steps": online, "vectorised_steps": int(h["env_steps"][i]),
                    "critic_updates": int(h["updates"][i]) * cfg.learner.utd,
                    "episodes": int(h["episodes"][i]),
-                   "episodes_this_chunk": int(len(t_idx)),
-                   "oracle_success_this_chunk": float(oracle[i][ended[i]].mean()) if len(t_idx) else None,
+                   **ep,
                    "rolling_success": float(np.mean(windows[i])) if windows[i] else None,
                    "curriculum_p": {NAMES[t]: float(p_task[i, 0, t]) for t in range(8)},
-                   "tasks_sampled": np.bincount(task[i][ended[i]], minlength=8).tolist() if len(t_idx) else [0] * 8,
                    "interventions": {CATEGORIES[k]: int(interv[i, k]) for k in range(4)},
                    "online_replay": int(h["replay"][i]), "refused_transitions": int(h["refused"][i]),
                    "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()),
