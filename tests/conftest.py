@@ -80,13 +80,41 @@ def sim():
     return SimPrograms()
 
 
+@pytest.fixture(scope="session")
+def expert_recording(sim):
+    """One scripted-expert episode per task (8 workspaces, one jitted program of 300 steps, failures kept), with
+    the recorder's stats and how many times the recorder was traced for it: test_demos.py's episodes, and the
+    demonstrations of the tiny run's test in test_train_resume.py (one recording, or one compile through the
+    persistent cache, for both)."""
+    import warnings
+
+    from findjax.policy import demos as D
+
+    traces0 = D._TRACES["record"]
+    with warnings.catch_warnings():  # one round only: a task whose start went unstable is left out (warned)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        eps, stats = D.record_demos(sim.ws, jax.random.PRNGKey(0), 1, num_workspaces=8, horizon=300,
+                                    keep_failed=True, return_stats=True, max_rounds=1)
+    return eps, stats, D._TRACES["record"] - traces0
+
+
+@pytest.fixture(scope="session")
+def tiny_trainer():
+    """The tiny training run's compiled programs (tests/tiny_run.py), one per process: test_train.py and
+    test_train_resume.py run in the same process (see the scheduling below), so its chunk, init and evaluator are
+    traced and compiled once for both."""
+    from tiny_run import make_trainer
+
+    return make_trainer()
+
+
 # ----------------------------------------------------------------------------- scheduling
 # The suite runs in 2 processes (pytest-xdist, --dist loadfile: a file's tests stay in one process and share its
 # compiled programs). With --no-loadscope-reorder (pyproject.toml; by default xdist 3.9 hands out the files by
 # their number of tests, most first, which sent test_train_resume.py, 2 tests and the slowest file, last to run
 # alone at the end), files go out in the order below: two to each process at the start, then one at a time as they
-# finish. So the slowest go first (cold cache, 2 cores: ~360, 260, 200, 170 s, then under 120 s each) and the
-# quick ones fill in behind them.
+# finish. So the slowest go first and the quick ones fill in behind them. The first and the third file go to the
+# same process: test_train_resume.py and test_train.py share the tiny run's programs there (tiny_trainer).
 _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_agent_loop.py", "test_workspace.py",
                 "test_brax_env.py", "test_demos.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
@@ -94,3 +122,35 @@ _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "te
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
     items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: keeps the order within a file
+
+
+# ----------------------------------------------------------------------------- where the suite's time goes
+# FINDJAX_COMPILE_LOG=DIR: every test process writes DIR/<worker>.tsv, one row per jax tracing / lowering /
+# compilation message (jax_log_compiles) with the test it happened in, for finding the programs the suite pays for.
+_COMPILE_LOG = os.environ.get("FINDJAX_COMPILE_LOG")
+_current_test = ["(collection)"]
+
+if _COMPILE_LOG:
+    import logging
+    import time as _time
+
+    class _CompileLog(logging.Handler):
+        def __init__(self, path):
+            super().__init__()
+            self.f = open(path, "a", buffering=1)
+
+        def emit(self, record):
+            msg = record.getMessage().replace("\t", " ").replace("\n", " ")
+            if not msg.startswith("Compiling "):
+                msg = msg[:400]
+            self.f.write(f"{_time.time():.2f}\t{_current_test[0]}\t{msg}\n")
+
+    pathlib.Path(_COMPILE_LOG).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_log_compiles", True)
+    _h = _CompileLog(pathlib.Path(_COMPILE_LOG) / f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.tsv")
+    _h.setLevel(logging.WARNING)
+    logging.getLogger("jax").addHandler(_h)
+
+    @pytest.hookimpl(tryfirst=True)
+    def pytest_runtest_setup(item):
+        _current_test[0] = item.nodeid

@@ -2,7 +2,6 @@
 actions by querying the frozen base policy, filling the offline replay buffer, clear errors on bad datasets."""
 import json
 import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -24,19 +23,14 @@ from findjax.tasks import INSTRUCTIONS, NUM_TASKS
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-HORIZON = 300
+HORIZON = 300  # the recording's sizes (conftest.py's expert_recording)
 N_WS = 8
 
 
 @pytest.fixture(scope="module")
-def recorded(sim):
-    """One episode per task (8 workspaces, one jitted program of HORIZON steps), failures kept."""
-    traces0 = D._TRACES["record"]
-    with warnings.catch_warnings():  # one round only: a task whose start went unstable is left out (warned)
-        warnings.simplefilter("ignore", RuntimeWarning)
-        eps, stats = D.record_demos(sim.ws, jax.random.PRNGKey(0), 1, num_workspaces=N_WS, horizon=HORIZON,
-                                    keep_failed=True, return_stats=True, max_rounds=1)
-    return eps, stats, D._TRACES["record"] - traces0
+def recorded(expert_recording):
+    """One episode per task (N_WS workspaces, one jitted program of HORIZON steps), failures kept (conftest.py)."""
+    return expert_recording
 
 
 @pytest.fixture(scope="module")

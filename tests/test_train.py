@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from findjax.train.config import ConfigError, parse_overrides, resolve
-from tiny_run import TINY, make_trainer, records
+from tiny_run import TINY, records
 
 
 @pytest.fixture(scope="module")
-def trainer():
-    return make_trainer()
+def trainer(tiny_trainer):
+    return tiny_trainer  # conftest.py: one per process, shared with the other file of the tiny run
 
 
 @pytest.fixture(scope="module")
