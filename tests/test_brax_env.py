@@ -43,7 +43,7 @@ def fx():
 
 def test_sizes_and_bad_arguments(fx):
     env = fx.env
-    assert env.observation_size == B.OBS_SIZE == 72
+    assert env.observation_size == B.OBS_SIZE == 80
     assert env.action_size == 4 and env.backend == "mjx"
     pose = B.FindTaskEnv(7, action_mode="pose", workspace=env.ws)
     assert pose.action_size == 8 and pose.task == 7
@@ -51,15 +51,32 @@ def test_sizes_and_bad_arguments(fx):
         B.FindTaskEnv("fly", workspace=env.ws)
     with pytest.raises(ValueError, match="task"):
         B.FindTaskEnv(NUM_TASKS, workspace=env.ws)
+    assert B.FindTaskEnv(None, workspace=env.ws).task is None
     with pytest.raises(ValueError, match="action_mode"):
         B.FindTaskEnv(0, action_mode="joint", workspace=env.ws)
     with pytest.raises(ValueError, match="episode_length"):
         B.FindTaskEnv(0, episode_length=0, workspace=env.ws)
 
 
+def test_multi_task_env_draws_every_task_and_says_which(fx):
+    """task=None: each reset draws a task uniformly; the start is feasible for it, info["task"] names it and the
+    observation's last 8 entries are its one-hot; a single-task env's one-hot is its own task."""
+    multi = B.FindTaskEnv(None, workspace=fx.env.ws)
+    n = 16
+    s = jax.jit(jax.vmap(multi.reset))(jax.random.split(jax.random.PRNGKey(5), n))
+    task = np.asarray(s.info["task"])
+    assert task.shape == (n,) and task.min() >= 0 and task.max() < NUM_TASKS
+    assert len(set(task.tolist())) >= 5, task  # 16 uniform draws from 8: at least 5 distinct but for ~0.2 %
+    np.testing.assert_array_equal(np.asarray(s.obs[:, -NUM_TASKS:]), np.eye(NUM_TASKS)[task])
+    z0 = np.asarray(s.info["z0"])
+    feas = np.asarray(F.feasibility(jnp.asarray(z0)))
+    assert feas[np.arange(n), task].mean() >= 0.9  # layout bias + 4 candidates (the single-task test: all)
+    np.testing.assert_array_equal(np.asarray(fx.s0.obs[:, -NUM_TASKS:]), np.eye(NUM_TASKS)[[OPEN] * NB])
+
+
 def test_reset_is_a_feasible_start(fx):
     s = fx.s0
-    assert s.obs.shape == (NB, 72) and s.obs.dtype == jnp.float32
+    assert s.obs.shape == (NB, 80) and s.obs.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(s.obs)))
     np.testing.assert_array_equal(s.reward, 0.0)
     np.testing.assert_array_equal(s.done, 0.0)
@@ -68,10 +85,10 @@ def test_reset_is_a_feasible_start(fx):
     np.testing.assert_array_equal(np.asarray(z0), np.asarray(fx.zs(s.pipeline_state)))
     assert np.all(np.asarray(F.feasibility(z0))[:, OPEN])
     np.testing.assert_array_equal(s.metrics["feasible"], 1.0)
-    # observation layout: proprio 16, z 53, drawer handle minus gripper site 3
+    # observation layout: proprio 16, z 53, drawer handle minus gripper site 3, the task's one-hot 8
     np.testing.assert_array_equal(np.asarray(s.obs[:, 16:69]), np.asarray(z0))
     np.testing.assert_array_equal(s.info["task_object"], B.OBJ_DRAWER)
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(s.obs[:, 69:]), axis=-1), s.metrics["distance"], rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(s.obs[:, 69:72]), axis=-1), s.metrics["distance"], rtol=1e-5)
     # different keys -> different layouts
     assert not np.allclose(np.asarray(z0[0, :21]), np.asarray(z0[1, :21]))
 
@@ -166,7 +183,7 @@ def test_brax_training_wrappers(fx):
     env = training.wrap(fx.env, episode_length=2)
     reset, step = jax.jit(env.reset), jax.jit(env.step)
     s = reset(jax.random.split(jax.random.PRNGKey(1), NB))
-    assert s.obs.shape == (NB, 72)
+    assert s.obs.shape == (NB, 80)
     act = jnp.broadcast_to(HOLD, (NB, 4))
     s1 = step(s, act)
     np.testing.assert_array_equal(s1.done, 0.0)
@@ -212,3 +229,31 @@ def test_brax_sac_runs():
     obs = jnp.zeros((env.observation_size,))
     a, _ = policy(obs, jax.random.PRNGKey(0))
     assert a.shape == (env.action_size,) and np.all(np.abs(np.asarray(a)) <= 1.0)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("FINDJAX_SAC_SMOKE") != "1",
+                    reason="brax SAC on the multi-task env, a few steps: minutes of MJX tracing on 2 CPU cores; "
+                    "set FINDJAX_SAC_SMOKE=1 to run it")
+def test_sac_baseline_script_runs_on_the_multi_task_env(tmp_path):
+    """experiments/sac_baseline.py end to end for a few steps: brax's evaluations before and after training in the
+    JSON with their wall-clock, success shares in [0, 1], finite losses."""
+    import importlib.util
+    import json
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "sac_baseline.py"
+    spec = importlib.util.spec_from_file_location("sac_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "sac.json"
+    argv = ["--num-envs", "4", "--eval-envs", "4", "--timesteps", "64", "--evals", "3", "--episode-length", "10",
+            "--min-replay", "0", "--batch-size", "16", "--hidden", "32,32", "--replay", "256",
+            "--updates-per-step", "1", "--out", str(out)]
+    assert mod.main(argv) == 0
+    rec = json.loads(out.read_text())
+    assert rec["task"] == "all" and not rec["stopped_by_budget"] and len(rec["evals"]) == 2
+    first, last = rec["evals"]
+    assert first["env_steps"] == 0 and last["env_steps"] >= 64 and last["wall_s"] >= first["wall_s"] > 0
+    assert all(0.0 <= e["success"] <= 1.0 and e["episode_length"] == 10.0 for e in rec["evals"])
+    assert np.isfinite(last["critic_loss"]) and rec["final_success"] == last["success"]

@@ -1,8 +1,10 @@
-"""A brax-compatible episodic environment on the FIND workspace: one task per env, sparse judge reward.
+"""A brax-compatible episodic environment on the FIND workspace: one task per env, or all eight, sparse judge reward.
 
 ``FindTaskEnv(task, episode_length=250, action_mode="delta")`` is a ``brax.envs.base.Env`` (reset / step /
 observation_size / action_size / backend), so brax's trainers (SAC, PPO) run episodic baselines on the same
-scene, physics and oracle judge as the reset-free FIND loop.
+scene, physics and oracle judge as the reset-free FIND loop. ``task=None`` is the multi-task env: every reset
+draws one of the eight tasks uniformly (``info["task"]``), as one FIND policy serves all eight. The task is a
+traced argument of the env's programs either way, so envs of different tasks on one workspace share them.
 
 Episode: ``reset(rng)`` samples ``num_candidates`` fresh layouts (``findjax.sim.layouts.sample_layout``, with the
 arrangement probabilities biased towards the task's start condition when ``layout_bias`` is on), computes each
@@ -27,8 +29,8 @@ Actions:
 - ``"pose"`` (8-D): the paper's raw action [x, y, z, qw, qx, qy, qz, g], passed to ``Workspace.step`` (which
   clips to the workspace box and handles bad quaternions as documented there).
 
-Observation (float32 [72]): proprio [16] (``Workspace.proprio``), scene state z [53] (``findjax.sim.layout``),
-task object minus gripper site [3].
+Observation (float32 [80]): proprio [16] (``Workspace.proprio``), scene state z [53] (``findjax.sim.layout``),
+task object minus gripper site [3], the task as a one-hot [8] (constant in a single-task env).
 """
 from __future__ import annotations
 
@@ -51,7 +53,7 @@ from findjax.tasks import NAMES, NUM_TASKS, task_id
 ACTION_MODES = ("delta", "pose")
 # task objects for the dense shaping term
 OBJ_CUBE_A, OBJ_CUBE_B, OBJ_MUG, OBJ_DRAWER = range(4)
-OBS_SIZE = 16 + L.Z_SIZE + 3
+OBS_SIZE = 16 + L.Z_SIZE + 3 + NUM_TASKS
 
 # Per-task layout bias: arrangement probabilities (order of layouts.ARRANGEMENTS: both_table, a_bowl, b_bowl,
 # both_bowl, a_on_b, b_on_a, a_cabinet, b_cabinet), P(mug on tree), P(drawer closed), P(drawer fully open); the
@@ -139,7 +141,7 @@ class FindTaskEnv(Env):
 
     def __init__(
         self,
-        task: int | str,
+        task: int | str | None,
         episode_length: int | None = 250,
         action_mode: str = "delta",
         dense: bool = False,
@@ -152,8 +154,10 @@ class FindTaskEnv(Env):
     ):
         if isinstance(task, str):
             task = task_id(task)
-        if isinstance(task, (bool, np.bool_)) or not isinstance(task, (int, np.integer)) or not 0 <= task < NUM_TASKS:
-            raise ValueError(f"task: an id in 0..{NUM_TASKS - 1} or a task name ({', '.join(NAMES)}), got {task!r}")
+        if task is not None and (isinstance(task, (bool, np.bool_)) or not isinstance(task, (int, np.integer))
+                                 or not 0 <= task < NUM_TASKS):
+            raise ValueError(f"task: an id in 0..{NUM_TASKS - 1}, a task name ({', '.join(NAMES)}) or None (all "
+                             f"tasks), got {task!r}")
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode: one of {ACTION_MODES}, got {action_mode!r}")
         if episode_length is not None and int(episode_length) < 1:
@@ -162,7 +166,7 @@ class FindTaskEnv(Env):
             raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
         if not np.isfinite(dense_scale):
             raise ValueError(f"dense_scale must be finite, got {dense_scale}")
-        self.task = int(task)
+        self.task = None if task is None else int(task)
         self.episode_length = None if episode_length is None else int(episode_length)
         self.action_mode = action_mode
         self.dense = bool(dense)
@@ -194,15 +198,16 @@ class FindTaskEnv(Env):
         return "mjx"
 
     def reset(self, rng: jax.Array) -> State:
-        ws_state, obs, z0, obj, feasible, dist = self._reset_core(rng)
+        spec = jnp.int32(-1 if self.task is None else self.task)
+        ws_state, obs, z0, obj, feasible, dist, task = self._reset_core(rng, spec)
         zero = jnp.zeros((), jnp.float32)
-        info = {"z0": z0, "task_object": obj, "truncation": zero}
+        info = {"z0": z0, "task": task, "task_object": obj, "truncation": zero}
         metrics = {"success": zero, "distance": dist, "feasible": feasible.astype(jnp.float32), "unstable": zero}
         return State(ws_state, obs, zero, zero, metrics, info)
 
     def step(self, state: State, action: jax.Array) -> State:
         ws_state, obs, reward, done, success, dist, trunc = self._step_core(
-            state.pipeline_state, state.info["z0"], state.info["task_object"], action
+            state.pipeline_state, state.info["z0"], state.info["task"], state.info["task_object"], action
         )
         info = dict(state.info)
         info["truncation"] = trunc
@@ -213,15 +218,18 @@ class FindTaskEnv(Env):
     # The physics and judge work, on arrays only, behind one jit each: brax's wrappers add their own keys to
     # State.info, and without this inner jit every wrapper combination (VmapWrapper, EpisodeWrapper, the SAC
     # trainer's prefill / training / eval programs) would re-trace the MJX step (seconds each on CPU).
-    def _reset_impl(self, rng):
-        ws_state, z0, feasible = sample_feasible_start(self.ws, rng, self.task, self.num_candidates, self.layout_bias)
-        obj = task_object(z0, self.task)
-        return ws_state, self._obs(ws_state, z0, obj), z0, obj, feasible, self._distance(ws_state, obj)
+    def _reset_impl(self, rng, spec):  # spec: the task id, or -1 for one drawn uniformly
+        k_task, rng = jax.random.split(rng)
+        task = jnp.where(spec < 0, jax.random.randint(k_task, (), 0, NUM_TASKS), spec).astype(jnp.int32)
+        ws_state, z0, feasible = sample_feasible_start(self.ws, rng, task, self.num_candidates, self.layout_bias)
+        obj = task_object(z0, task)
+        obs = self._obs(ws_state, z0, obj, task)
+        return ws_state, obs, z0, obj, feasible, self._distance(ws_state, obj), task
 
-    def _step_impl(self, ws_state, z0, obj, action):
+    def _step_impl(self, ws_state, z0, task, obj, action):
         ws_state = self.ws.step(ws_state, self.to_pose_action(ws_state, action))
         z = self.ws.scene_state(ws_state)
-        success = J.judge(z0, z, jnp.int32(self.task))
+        success = J.judge(z0, z, task)
         dist = self._distance(ws_state, obj)
         if self.episode_length is None:
             time_up = jnp.zeros((), bool)
@@ -230,7 +238,8 @@ class FindTaskEnv(Env):
         done = success | time_up | ws_state.unstable
         trunc = time_up & ~success & ~ws_state.unstable
         f32 = lambda x: x.astype(jnp.float32)  # noqa: E731
-        return ws_state, self._obs(ws_state, z, obj), self.reward(success, dist), f32(done), f32(success), dist, f32(trunc)
+        obs = self._obs(ws_state, z, obj, task)
+        return ws_state, obs, self.reward(success, dist), f32(done), f32(success), dist, f32(trunc)
 
     # ------------------------------------------------------------------ helpers
     def reward(self, success: jax.Array, distance: jax.Array) -> jax.Array:
@@ -270,10 +279,11 @@ class FindTaskEnv(Env):
         ee, _ = self.ws.ee_pose(ws_state)
         return jnp.linalg.norm(self.object_position(ws_state, obj) - ee).astype(jnp.float32)
 
-    def _obs(self, ws_state: WorkspaceState, z: jax.Array, obj: jax.Array) -> jax.Array:
+    def _obs(self, ws_state: WorkspaceState, z: jax.Array, obj: jax.Array, task: jax.Array) -> jax.Array:
         ee, _ = self.ws.ee_pose(ws_state)
         rel = self.object_position(ws_state, obj) - ee
-        return jnp.concatenate([self.ws.proprio(ws_state), z, rel]).astype(jnp.float32)
+        onehot = jax.nn.one_hot(task, NUM_TASKS, dtype=jnp.float32)
+        return jnp.concatenate([self.ws.proprio(ws_state), z, rel, onehot]).astype(jnp.float32)
 
 
 def smoke_train_sac(
