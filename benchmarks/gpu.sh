@@ -5,7 +5,7 @@
 # `.anchors` (a copy of ../shared/anchors), then:
 #
 #   bash benchmarks/gpu.sh sim playground learner   # sections: sim simvar playground learner calibrate
-#                                                   #   reset_free train sweep study (any order, any subset)
+#                                                   #   reset_free train sweep study sac (any order, any subset)
 #
 # Every section writes its JSON under $OUT and its log to $OUT/<section>.log; a section that fails or runs past
 # its time limit is reported and the next one runs.
@@ -66,6 +66,9 @@ for sec in "$@"; do
       run ${STUDY_LIMIT:-560} study python3 experiments/study.py ${STUDY:-ablation} --preset gpu --seeds ${SEEDS:-5} \
           --out /tmp/study --no-figures ${STUDY_ARGS:-}
       tar czf "$OUT/study.tgz" -C /tmp --exclude=checkpoints study && ls -l "$OUT/study.tgz" ;;
+    sac)         # the baseline: brax's SAC from scratch with resets (experiments/sac_baseline.py), all tasks, one policy
+      run ${SAC_LIMIT:-500} sac python3 experiments/sac_baseline.py --time-budget ${SAC_BUDGET:-450} ${SAC_ARGS:-} \
+          --out "$OUT/sac.json" ;;
     *) echo "unknown section $sec" ;;
   esac
 done

@@ -415,3 +415,17 @@ def test_paired_eval_study_variants_and_loop_by_hand():
              "gate_open": 0.5},
             {"member": 1, "variant": "full", "episodes": 20, "interventions/a": 1, "gate_open": 0.7}]
     assert mod.loop_table(recs)[2] == "| full | 10-20 | 5.0-20.0 % | 0.50-0.70 |"
+
+
+def test_sac_baseline_arguments_are_checked_before_anything_runs(capsys):
+    """experiments/sac_baseline.py refuses bad arguments by name before brax or the simulator start."""
+    mod = _load("sac_baseline")
+    for argv, name in ((["--task", "fly"], "--task"), (["--num-envs", "0"], "--num-envs"),
+                       (["--episode-length", "0"], "--episode-length"), (["--hidden", "256,x"], "--hidden"),
+                       (["--timesteps", "100", "--min-replay", "100"], "--min-replay"),
+                       (["--time-budget", "0"], "--time-budget")):
+        with pytest.raises(SystemExit):
+            mod.parse(argv)
+        assert name in capsys.readouterr().err, argv
+    a = mod.parse(["--task", "stack", "--hidden", "64,64", "--dense"])
+    assert a.task == "stack" and a.hidden == (64, 64) and a.dense and a.time_budget == float("inf")
