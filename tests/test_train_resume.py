@@ -19,7 +19,7 @@ def trainer(tiny_trainer):
     return tiny_trainer  # conftest.py: one per process, shared with the other file of the tiny run
 
 
-def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
+def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path, capsys):
     from findjax.io.checkpoint import load_checkpoint
     from findjax.train import run
 
@@ -62,9 +62,12 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path):
     assert strip(records(out / "metrics.jsonl")) == strip(records(ref_out / "metrics.jsonl"))
 
     # the command line's --resume reaches the same checks: a changed configuration is refused, naming the section
-    r = subprocess.run(cmd + ["--set", "run.chunks=4", "--resume"], env=subprocess_env(), capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode != 0 and "differs" in r.stdout + r.stderr and "run" in r.stdout + r.stderr, r.stderr[-2000:]
+    # (in this process: the refusal comes before anything is traced, and a process start costs ~10 s here)
+    from findjax import cli
+
+    assert cli.main(cmd[3:] + ["--set", "run.chunks=4", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "differs" in err and "run" in err, err[-2000:]
 
 
 def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, expert_recording, tmp_path):
