@@ -252,7 +252,7 @@ def test_sac_baseline_script_runs_on_the_multi_task_env(tmp_path):
             "--updates-per-step", "1", "--out", str(out)]
     assert mod.main(argv) == 0
     rec = json.loads(out.read_text())
-    assert rec["task"] == "all" and not rec["stopped_by_budget"] and len(rec["evals"]) >= 2  # brax adds a last one
+    assert rec["task"] == "all" and not rec["stopped_by_budget"] and len(rec["evals"]) == 3  # at 0, 32, 64 steps
     first, last = rec["evals"][0], rec["evals"][-1]
     assert first["env_steps"] == 0 and last["env_steps"] >= 64 and last["wall_s"] >= first["wall_s"] > 0
     assert all(0.0 <= e["success"] <= 1.0 and e["episode_length"] == 10.0 for e in rec["evals"])
