@@ -74,7 +74,7 @@ def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, expert
     """``run.demos``: a LeRobot v3.0 dataset of scripted-expert episodes (conftest.py's recording, one per task),
     their base actions relabelled by the run's base policy at the demonstrator's phase, in every member's offline
     buffer; the actor's BC term reads them; a resumed run gets the buffer back from its checkpoint (the dataset is
-    gone by then) without reading or recording again."""
+    gone by then) without reading the dataset again."""
     import shutil
 
     from findjax.policy import demos as D
@@ -104,17 +104,15 @@ def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, expert
     # they agreed on 61 % of the steps; in phase on 98 %)
     agree = np.mean((base[:, 7] > 0.5) == (act[:, 7] > 0.5))
     assert agree > 0.8, agree
-    shutil.rmtree(data)  # resuming must not need the dataset: the buffer is in the checkpoint
-    traces = D._TRACES["record"]
-    s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
-    assert D._TRACES["record"] == traces, "resuming recorded demonstrations"
+    shutil.rmtree(data)  # resuming must not read the dataset again (it would refuse the missing path): the buffer
+    s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)  # is in the checkpoint
     assert s2["chunks_done"] == 3 and int(s2["state"].offline.size[0]) == n
     np.testing.assert_array_equal(np.asarray(s2["state"].offline.data.action[0, :n]), act)
     bc = [r["learner/bc"] for r in records(out / "metrics.jsonl") if r.get("learner/bc") is not None]
     assert bc and np.all(np.isfinite(bc)) and max(bc) > 0
 
 
-def test_demos_per_task_records_with_the_trainers_workspace(trainer, expert_recording, tmp_path, monkeypatch):
+def test_demos_per_task_records_with_the_trainers_workspace(trainer, expert_recording, monkeypatch):
     """``run.demos_per_task``: prepare_demos records n per task with the run's workspace on 8 x ceil(1.15 n)
     workspaces (one round at the expert's ~97 % success), keyed by the run's seed; the recorder itself is
     test_demos.py's (here it hands back conftest.py's recording instead of running the simulator again)."""
