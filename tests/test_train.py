@@ -226,12 +226,21 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
     import nbformat
     from nbclient import NotebookClient
 
-    nb = nbformat.read(str(pathlib.Path(__file__).parent.parent / "notebooks" / "analysis.ipynb"), as_version=4)
+    root = pathlib.Path(__file__).parent.parent
+    nb = nbformat.read(str(root / "notebooks" / "analysis.ipynb"), as_version=4)
+    # the kernel inherits this environment; the checkout goes first on its path, so the notebook imports the
+    # findjax under test even where the package is not installed (or an editable install points elsewhere)
+    saved = {k: os.environ.get(k) for k in ("FINDJAX_RUN", "PYTHONPATH")}
     os.environ["FINDJAX_RUN"] = str(out)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(root)] + ([saved["PYTHONPATH"]] if saved["PYTHONPATH"] else []))
     try:
         NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     finally:
-        os.environ.pop("FINDJAX_RUN", None)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     for name in ("learning_curves.png", "task_sampling.png", "per_task.png"):
         assert (out / "figures" / name).stat().st_size > 1000
 
