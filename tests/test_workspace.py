@@ -58,22 +58,19 @@ def test_cpu_flag_respects_user_choice():
     assert findjax._xla.needs_cpu_flag()
 
 
-_PHYSICS_200 = {}
-
-
-def _physics_200(ws):
+@pytest.fixture(scope="module")
+def physics_200(sim):
     """jitted: 200 physics steps of one unbatched MjData with a force ``f`` held on the drawer's joint (0: none).
     One program for the C MuJoCo comparison and the drawer test: the data of ``put_data`` and of ``Workspace.init``
     have the same structure, and both are placed on the device first (jit keys on whether an array is committed to
     a device, which ``put_data``'s are and a slice of a jitted output is not)."""
-    if id(ws) not in _PHYSICS_200:
-        _PHYSICS_200[id(ws)] = jax.jit(lambda x, f: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
-            qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x))
-    run = _PHYSICS_200[id(ws)]
-    return lambda x, f: run(jax.device_put(x, jax.devices()[0]), jax.device_put(f, jax.devices()[0]))
+    ws, dev = sim.ws, jax.devices()[0]
+    run = jax.jit(lambda x, f: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
+        qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x))
+    return lambda x, f: run(jax.device_put(x, dev), jax.device_put(f, dev))
 
 
-def test_mjx_matches_c_mujoco_200_steps(sim):
+def test_mjx_matches_c_mujoco_200_steps(sim, physics_200):
     """Same state, same controls, 200 physics steps (1 s): arm moving, cubes stacked, mug hanging."""
     ws = sim.ws
     m = ws.mj_model
@@ -86,7 +83,7 @@ def test_mjx_matches_c_mujoco_200_steps(sim):
     d.ctrl[7] = 0.01
     mujoco.mj_forward(m, d)
     dx = mjx.put_data(m, d, impl="jax")
-    out = _physics_200(ws)(dx, jnp.float32(0.0))  # no force on the drawer: plain mjx.step
+    out = physics_200(dx, jnp.float32(0.0))  # no force on the drawer: plain mjx.step
     for _ in range(200):
         mujoco.mj_step(m, d)
     # stated tolerance: float32 MJX vs float64 C MuJoCo; measured 6e-7 rad (arm) and 1.3e-4 (objects)
@@ -167,11 +164,11 @@ def test_hanging_pose_is_at_rest(sim):
     assert (np.linalg.norm(z[:, L.MUG_POS] - pos, axis=-1) < 0.003).all()
 
 
-def test_drawer_opens_and_closes_full_range(sim):
+def test_drawer_opens_and_closes_full_range(sim, physics_200):
     ws = sim.ws
     states = sim.init(_layouts("both_table", 0.0))
     d = jax.tree.map(lambda x: x[0], states.data)
-    push = _physics_200(ws)  # one program for both pushes (the force is an argument) and the C MuJoCo comparison
+    push = physics_200  # one program for both pushes (the force is an argument) and the C MuJoCo comparison
     opened = push(d, jnp.float32(30.0))
     assert float(opened.qpos[ws.drawer_qadr]) == pytest.approx(0.15, abs=0.003)
     closed = push(opened, jnp.float32(-30.0))
