@@ -366,8 +366,8 @@ def run(
     chunk_keys, eval_keys = _fold(keys, CHUNK_STREAM), _fold(keys, EVAL_STREAM)
     t_start = time.perf_counter()
 
-    if offline is None and uses_demos(rc):  # resuming: an empty buffer of the run's size, filled by the restore
-        offline = _empty_offline(cfg, S)
+    if offline is None:  # no demonstrations, or resuming (the restore fills it): an empty buffer of the run's size,
+        offline = _empty_offline(cfg, S)  # passed in either way, so runs with and without demos share one init program
     state = tr.init(_fold(keys, INIT_STREAM), hp, lp, offline)
     start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
     if resume and latest is not None:
