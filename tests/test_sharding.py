@@ -3,10 +3,14 @@
 Checks: (1) a 4-device learner update on a fixed global batch equals the 1-device update on that batch; (2) the
 4-device curriculum update of 8 workspaces' outcomes equals the 1-device update, exactly (and a 1-device mesh
 reduces to the plain update); (3) a sharded training chunk (8 workspaces, 4 devices, learner on after a few steps)
-is finite, keeps the learner identical on every device and no device holds the whole workspace batch; (4) the
-4-device chunk equals a 1-device sharded run of the same size on every transition before the learner starts.
-Cold, the subprocess compiles two MJX training programs (minutes on 2 cores); warm, the persistent compilation
-cache (inherited from the parent's environment, see conftest.py) makes it fast.
+is finite, keeps the learner identical on every device and no device holds the whole workspace batch; (4a) the
+4-device run starts exactly where a 1-device sharded run of the same size starts (every workspace's scene, task and
+policy state, the learner, the curriculum); (4b, with FINDJAX_SHARDING_FULL=1 only) the 4-device chunk equals the
+1-device sharded chunk on every transition before the learner starts. (4b) costs a second MJX training program,
+~1.5 minutes of the suite's ~10 on 2 cores, for what (4a) and (2) check at their source: per-workspace keys
+``split(key, W)[g]`` whatever the device count, the curriculum's outcomes in global order. Run it when changing
+the loop's random draws or the sharding. Cold, the subprocess compiles one MJX training program; warm, the
+persistent compilation cache (inherited from the parent's environment, see conftest.py) makes it fast.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import numpy as np
 import pytest
 
 D, W, T = 4, 8, 8  # devices, workspaces, chunk steps
+FULL = os.environ.get("FINDJAX_SHARDING_FULL") == "1"  # also run the 1-device sharded chunk: check (4b)
 MIN_ONLINE = 48  # 2 rows per device and step from step 2: the learner starts at step 7 (12 rows per device)
 CAP = 64
 
@@ -109,16 +114,33 @@ def _chunk_check(S, jax, jnp):
                                             actor_every=2, lang_dim=8))
     hp, lp = default_hparams(cfg.learner), LoopParams()
     ws = Workspace(cfg.sim)
-    runs = {}
-    for d in (D, 1):
+    runs, starts = {}, {}
+    for d in (D, 1) if FULL else (D,):
         mesh = S.make_mesh(jax.devices()[:d])
         init, chunk = S.make_sharded_train(cfg, mesh, ws)
         st = jax.jit(init)(jax.random.PRNGKey(0), hp, lp)
+        starts[d] = S.to_host(st)  # (before the chunk: it donates the state)
         st, m = jax.jit(chunk, donate_argnums=0)(st, jax.random.PRNGKey(1), hp, lp)
         runs[d] = (st, m)
-    st4, m4 = runs[D]
-    h4, h1 = S.to_host(runs[D]), S.to_host(runs[1])
+    if not FULL:  # the 1-device sharded run's start only: its init program, not a second chunk
+        init1, _ = S.make_sharded_train(cfg, S.make_mesh(jax.devices()[:1]), ws)
+        starts[1] = S.to_host(jax.jit(init1)(jax.random.PRNGKey(0), hp, lp))
     out = {}
+    # (4a) the start of the 4-device run equals the 1-device sharded run's: every workspace's scene, task, base
+    # policy state and counters, the learner and the shared curriculum (the replay is empty in both)
+    start_diff, start_exact = 0.0, True
+    for a4, a1 in zip(jax.tree.leaves((starts[D].loop, starts[D].learner)),
+                      jax.tree.leaves((starts[1].loop, starts[1].learner))):
+        assert a4.shape == a1.shape, (a4.shape, a1.shape)
+        if np.issubdtype(a1.dtype, np.floating):
+            start_diff = max(start_diff, float(np.abs(a4 - a1).max())) if a1.size else start_diff
+        else:
+            start_exact &= bool(np.array_equal(a4, a1))
+    out["start_max_diff"], out["start_exact"] = start_diff, start_exact
+    out["start_leaves"] = len(jax.tree.leaves(starts[D].loop))
+    out["start_tasks"] = np.asarray(starts[D].loop.task).tolist()
+    st4, m4 = runs[D]
+    h4 = S.to_host(runs[D])
     # (3) the 4-device chunk
     floats = [x for x in jax.tree.leaves(h4) if np.issubdtype(x.dtype, np.floating)]
     out["finite"] = all(bool(np.isfinite(x).all()) for x in floats)
@@ -134,8 +156,13 @@ def _chunk_check(S, jax, jnp):
     out["workspace_devices"] = sorted({len(x.addressable_shards) for x in ws_leaves})
     out["replay_rows_per_device"] = sorted({s[0] for x in jax.tree.leaves(st4.online.data)
                                             for s in S.device_shapes(x)})
-    out["online_size"] = [np.asarray(h4[0].online.size).tolist(), np.asarray(h1[0].online.size).tolist()]
-    # (4) 4 devices vs 1: every transition inserted before the learner's first update, in global order
+    out["online_size"] = np.asarray(h4[0].online.size).tolist()
+    if not FULL:
+        return out
+    # (4b, FINDJAX_SHARDING_FULL=1) 4 devices vs 1: every transition inserted before the learner's first update,
+    # in global order
+    h1 = S.to_host(runs[1])
+    out["online_size_1dev"] = np.asarray(h1[0].online.size).tolist()
     n = int(np.asarray(h1[0].online.size)[0]) // W  # steps inserted
     per = CAP // D
 
@@ -222,11 +249,23 @@ def test_sharded_chunk_runs_finite_identical_learner_split_workspaces(result):
     assert r["workspace_rows_per_device"] == [W // D], r  # no device holds the whole batch
     assert r["workspace_devices"] == [D]
     assert r["replay_rows_per_device"] == [CAP // D]
-    assert r["online_size"] == [[14] * D, [56]]
+    assert r["online_size"] == [14] * D
 
 
+def test_four_devices_start_like_one_device(result):
+    """The keys of every per-workspace draw are ``split(key, W)[g]`` for global workspace g, so the 4-device run
+    starts where the 1-device sharded run does, to float rounding of differently-sized batches."""
+    r = result["chunk"]
+    assert r["start_leaves"] > 10 and min(r["start_tasks"]) >= 0, r
+    assert r["start_exact"], r  # tasks, counters, policy phases, PRNG-derived integers
+    assert r["start_max_diff"] <= 1e-5, r["start_max_diff"]
+
+
+@pytest.mark.skipif(not FULL, reason="the 1-device sharded chunk is a second MJX training program (~1.5 min on 2 "
+                    "cores); set FINDJAX_SHARDING_FULL=1 to compare the whole chunk before learning")
 def test_four_devices_equal_one_device_before_learning(result):
     r = result["chunk"]
+    assert r["online_size_1dev"] == [56]
     assert r["steps_compared"] == 7
     assert all(r["transition_exact"].values()), r["transition_exact"]  # task ids
     # the same keys per workspace: the physics agrees up to float differences of differently-sized batches
