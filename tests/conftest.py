@@ -84,8 +84,8 @@ def sim():
 def expert_recording(sim):
     """One scripted-expert episode per task (8 workspaces, one jitted program of 300 steps, failures kept), with
     the recorder's stats and how many times the recorder was traced for it: test_demos.py's episodes, and the
-    demonstrations of the tiny run's test in test_train_resume.py (one recording, or one compile through the
-    persistent cache, for both)."""
+    demonstrations of the tiny run's test in test_train_resume.py (one recording for both: they run in one process,
+    see the scheduling below)."""
     import warnings
 
     from findjax.policy import demos as D
@@ -100,28 +100,33 @@ def expert_recording(sim):
 
 @pytest.fixture(scope="session")
 def tiny_trainer():
-    """The tiny training run's compiled programs (tests/tiny_run.py), one per process: test_train.py and
-    test_train_resume.py run in the same process (see the scheduling below), so its chunk, init and evaluator are
-    traced and compiled once for both."""
+    """The tiny training run's compiled programs (tests/tiny_run.py), one per process: test_train.py,
+    test_train_resume.py and test_demos.py run in the same process (see the scheduling below), so its chunk, init,
+    evaluator and relabelling program are traced and compiled once for them."""
     from tiny_run import make_trainer
 
     return make_trainer()
 
 
 # ----------------------------------------------------------------------------- scheduling
-# The suite runs in 2 processes (pytest-xdist, --dist loadfile: a file's tests stay in one process and share its
-# compiled programs). With --no-loadscope-reorder (pyproject.toml; by default xdist 3.9 hands out the files by
-# their number of tests, most first, which sent test_train_resume.py, 2 tests and the slowest file, last to run
-# alone at the end), files go out in the order below: two to each process at the start, then one at a time as they
-# finish. So the slowest go first and the quick ones fill in behind them. The first and the third file go to the
-# same process: test_train_resume.py and test_train.py share the tiny run's programs there (tiny_trainer).
-_HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_agent_loop.py", "test_workspace.py",
-                "test_brax_env.py", "test_demos.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
+# The suite runs in 2 processes (pytest-xdist, --dist loadgroup, pyproject.toml). Every test gets an xdist_group
+# mark: its file's name, or for the files below one shared group, so that a group's tests run in one process and
+# share its session fixtures' programs and data: test_train_resume.py, test_train.py and test_demos.py share the
+# tiny run's chunk, init and evaluator (tiny_trainer), the expert recording (expert_recording) and the default base
+# policy's relabelling program. With --no-loadscope-reorder (by default xdist 3.9 hands out the groups by their
+# number of tests, most first, which sent the slowest group, with few tests, last to run alone at the end), groups
+# go out in the order below: two to each process at the start, then one at a time as they finish. So the slowest
+# go first and the quick ones fill in behind them.
+_GROUPS = {"test_train_resume.py": "tiny_run", "test_train.py": "tiny_run", "test_demos.py": "tiny_run"}
+_HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_demos.py", "test_agent_loop.py",
+                "test_workspace.py", "test_brax_env.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
     items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: keeps the order within a file
+    for it in items:
+        it.add_marker(pytest.mark.xdist_group(_GROUPS.get(it.path.name, it.path.name)))
 
 
 # ----------------------------------------------------------------------------- where the suite's time goes

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from findjax.agent.loop import TIME_LIMIT
 from findjax.io import lerobot as LR
 from findjax.policy import demos as D
-from findjax.policy.base import Imperfection, make_base_policy
+from findjax.policy.base import Imperfection
 from findjax.rl import encoders as E
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig
@@ -239,14 +239,18 @@ def test_relabel_with_the_same_expert_gives_the_recorded_actions(episodes):
 
 
 @pytest.fixture(scope="module")
-def imperfect():
-    return make_base_policy(Imperfection())
+def imperfect(tiny_trainer):
+    """The default base policy (``Imperfection()``) as the tiny run's trainer holds it: a relabelling program is
+    keyed by the policy's functions and the chunk size, so with prepare_demos' chunk size (the default) these tests
+    and test_train_resume.py's run with demonstrations (same process: conftest.py's groups) share one."""
+    assert tiny_trainer.cfg.imperfection == Imperfection()
+    return tiny_trainer.base_policy
 
 
 def test_relabel_with_the_imperfect_policy_differs(episodes, imperfect):
     k = jax.random.PRNGKey(3)
-    base = D.relabel_base_actions(episodes, imperfect, k, chunk_episodes=N_WS)
-    again = D.relabel_base_actions(episodes, imperfect, k, chunk_episodes=N_WS)
+    base = D.relabel_base_actions(episodes, imperfect, k)
+    again = D.relabel_base_actions(episodes, imperfect, k)
     for e, b, b2 in zip(episodes, base, again):
         np.testing.assert_array_equal(b, b2)  # deterministic given the key
         # a per-task bias of >= 4 mm (plus jitter and noise) on every commanded position
@@ -286,7 +290,7 @@ def test_fill_features_and_recorded_proprio(episodes, imperfect):
     n = sum(len(e["next.done"]) for e in episodes)
     spec = R.transition_spec((E.STATE_FEATURE_SIZE,), 16, 8)
     traces0 = D._TRACES["fill"]
-    st = D.relabel_and_fill(episodes, imperfect, R.init(spec, n), chunk_episodes=N_WS, block_rows=1024)
+    st = D.relabel_and_fill(episodes, imperfect, R.init(spec, n), block_rows=1024)
     assert D._TRACES["fill"] - traces0 == 1  # every block (the padded last one too) runs one program
     assert int(st.inserted) == n and int(st.refused) == 0
     z = np.concatenate([e["observation.state"] for e in episodes])
