@@ -18,8 +18,13 @@ W, T = 4, 250  # the loop test: 4 workspaces for 5 s
 
 @pytest.fixture(scope="module")
 def expert_eval(sim):
+    """24 workspaces for the longest time limit (400 steps): the one program of the suite that runs long enough to
+    be compiled at XLA's default optimisation level rather than conftest.py's level 0 (2 cores, alone: compile
+    24.6 -> 44.3 s, run 42.5 -> 11.3 s)."""
     reset, act = make_base_policy(Imperfection.perfect())
-    return jax.jit(make_evaluator(sim.ws, reset, act, EPISODES))(jax.random.PRNGKey(1))
+    evaluate = jax.jit(make_evaluator(sim.ws, reset, act, EPISODES),
+                       compiler_options={"xla_backend_optimization_level": 2})
+    return evaluate(jax.random.PRNGKey(1))
 
 
 # Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;

@@ -33,16 +33,16 @@ def test_tiny_training_end_to_end(reference):
                                                 "checkpoints"}
     recs = records(out / "metrics.jsonl")
     assert [r["chunk"] for r in recs] == [0, 1, 2]
-    assert [r["online_steps"] for r in recs] == [400, 800, 1200]  # 4 workspaces x 100 steps per chunk
+    assert [r["online_steps"] for r in recs] == [200, 400, 600]  # 4 workspaces x 50 steps per chunk
     last = recs[-1]
     assert last["critic_updates"] > 0, "the learner never updated"
     assert last["online_replay"] > 64 and last["refused_transitions"] == 0
     assert last["episodes"] > 0
     losses = [v for r in recs for k, v in r.items() if k.startswith("learner/")]
     assert losses and np.all(np.isfinite(losses))
-    # evaluations: at the start (the base policy), when 800 online steps are crossed, and at the end
+    # evaluations: at the start (the base policy), when 400 online steps are crossed, and at the end
     evals = records(out / "evals.jsonl")
-    assert [e["online_steps"] for e in evals] == [0, 800, 1200]
+    assert [e["online_steps"] for e in evals] == [0, 400, 600]
     for e in evals:
         rates = {k.split("/")[1]: v for k, v in e.items() if k.startswith("success/")}
         counts = {k.split("/")[1]: v for k, v in e.items() if k.startswith("episodes/")}
@@ -52,7 +52,7 @@ def test_tiny_training_end_to_end(reference):
     assert cfg["train"]["num_workspaces"] == 4 and cfg["run"]["chunks"] == 3
     assert cfg["conventions"]["critic_updates_per_transition"] == pytest.approx(2 / 4)
     st = summary["state"]
-    assert int(st.env_steps[0]) == 300
+    assert int(st.env_steps[0]) == 150
 
 
 def test_chunk_episodes_leave_untasked_episodes_out_of_windows_and_counts():
@@ -180,13 +180,13 @@ def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
     assert s["stopped_by_budget"] and s["chunks_done"] == 2
     assert (out / "checkpoints" / "ckpt_0000000002.npz").exists()
     fe = json.loads((out / "final_eval.json").read_text())
-    assert fe["online_steps"] == 800 and fe["chunks_done"] == 2 and fe["chunks_planned"] == 3
+    assert fe["online_steps"] == 400 and fe["chunks_done"] == 2 and fe["chunks_planned"] == 3
     m = fe["members"][0]
     assert m["mean_success"] == pytest.approx(np.mean(list(m["success"].values())))
     s2 = run.run("cpu", over, out=str(out), quiet=True, trainer=trainer, resume=True)
     assert s2["chunks_done"] == 3 and not s2["stopped_by_budget"]
     assert [r["chunk"] for r in records(out / "metrics.jsonl")] == [0, 1, 2]
-    assert json.loads((out / "final_eval.json").read_text())["online_steps"] == 1200
+    assert json.loads((out / "final_eval.json").read_text())["online_steps"] == 600
 
 
 def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):
@@ -257,11 +257,11 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
         "sweep_table", pathlib.Path(__file__).parent.parent / "experiments" / "sweep_table.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    assert mod.main([str(out), "--at", "0,800", "--last", "2"]) == 0
+    assert mod.main([str(out), "--at", "0,400", "--last", "2"]) == 0
     text = capsys.readouterr().out
     head, rule, row = text.strip().splitlines()
     assert [c.strip() for c in head.strip("|").split("|")] == [
-        "variant", "seeds", "0", "800", "1200", "mean of the last 2 points", "mean Q", "executed correction",
+        "variant", "seeds", "0", "400", "600", "mean of the last 2 points", "mean Q", "executed correction",
         "gate open"]
     evals = [e["mean_success"] for e in records(out / "evals.jsonl")]
     last_metrics = records(out / "metrics.jsonl")[-1]
@@ -276,7 +276,7 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
     arch = tmp_path / "run.tgz"
     with tarfile.open(arch, "w:gz") as tf:
         tf.add(out, arcname="run")
-    assert mod.main([str(arch), "--at", "0,800", "--last", "2"]) == 0
+    assert mod.main([str(arch), "--at", "0,400", "--last", "2"]) == 0
     assert capsys.readouterr().out == text
     with pytest.raises(SystemExit, match="--last"):
         mod.main([str(out), "--last", "0"])

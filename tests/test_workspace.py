@@ -244,16 +244,25 @@ def test_layout_from_z_reads_back_the_layout(sim):
     np.testing.assert_allclose(np.asarray(sim.scene_state(sim.init(jnp.asarray(back)))), z, atol=1e-6)
 
 
-def test_home_arm_moves_only_the_arm_of_selected_workspaces(sim):
-    """Between episodes the loop sends the arm home (Workspace.home_arm): the arm and fingers at the home
-    posture at rest, the gripper open, the held action home; the objects' positions and velocities as they were;
-    unselected workspaces untouched."""
+@pytest.fixture(scope="module")
+def restart(sim):
+    """jitted, batched ``Workspace.restart(state, object_qpos, relayout, home)``: what the loop runs between
+    episodes, and what ``home_arm`` (relayout off) and ``relayout`` (home off) call; one program for both tests
+    (inputs placed on the device first: jit keys on whether an array is committed, see physics_200)."""
+    run, dev = jax.jit(jax.vmap(sim.ws.restart)), jax.devices()[0]
+    return lambda *args: run(*jax.device_put(args, dev))
+
+
+def test_home_arm_moves_only_the_arm_of_selected_workspaces(sim, restart):
+    """Between episodes the loop sends the arm home (Workspace.restart's ``home``, as Workspace.home_arm): the arm
+    and fingers at the home posture at rest, the gripper open, the held action home; the objects' positions and
+    velocities as they were; unselected workspaces untouched."""
     ws = sim.ws
     states = sim.init(_layouts("both_table", 0.0, seed=2))
     low = jnp.tile(jnp.asarray([[0.45, 0.05, 0.08, *DOWN_QUAT, 1.0]], jnp.float32), (N, 1))  # low, closed
     states, _, _ = sim.drive(states, low, 25)
     where = jnp.array([True, False, True, False])
-    out = jax.jit(jax.vmap(ws.home_arm))(states, where)
+    out = restart(states, states.data.qpos[:, 9:], jnp.zeros_like(where), where)  # = vmap(ws.home_arm)
     q0, q1 = np.asarray(states.data.qpos), np.asarray(out.data.qpos)
     v0, v1 = np.asarray(states.data.qvel), np.asarray(out.data.qvel)
     for w in (1, 3):
@@ -274,12 +283,13 @@ def test_home_arm_moves_only_the_arm_of_selected_workspaces(sim):
         np.testing.assert_allclose(np.asarray(out.last_action[w, :3]), z[w, L.EE_POS], atol=1e-5)
 
 
-def test_relayout_only_touches_selected_workspaces(sim):
-    ws = sim.ws
+def test_relayout_only_touches_selected_workspaces(sim, restart):
+    """Scene recovery (Workspace.restart's ``relayout``, as Workspace.relayout): the new layout at rest, the arm
+    home, only where selected."""
     states = sim.init(_layouts("both_table", 0.0))
     new = _layouts("both_bowl", 1.0, seed=5)
     where = jnp.array([False, True, False, True])
-    out = jax.jit(jax.vmap(ws.relayout))(states, new, where)
+    out = restart(states, new, where, jnp.zeros_like(where))  # = vmap(ws.relayout)
     q0, q1 = np.asarray(states.data.qpos), np.asarray(out.data.qpos)
     np.testing.assert_array_equal(q1[[0, 2]], q0[[0, 2]])
     np.testing.assert_allclose(q1[[1, 3], 9:], np.asarray(new)[[1, 3]], atol=1e-6)

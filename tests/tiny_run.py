@@ -2,10 +2,10 @@
 import json
 import os
 
-# small enough to compile once and run in seconds: 4 workspaces, chunks of 100 steps, a tiny learner
+# small enough to compile once and run in seconds: 4 workspaces, chunks of 50 steps, a tiny learner
 TINY = [
-    "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=800", "run.checkpoint_every=1",
-    "train.num_workspaces=4", "train.chunk_steps=100", "train.min_online=64",
+    "run.chunks=3", "run.eval_rollouts=1", "run.eval_every=400", "run.checkpoint_every=1",
+    "train.num_workspaces=4", "train.chunk_steps=50", "train.min_online=64",
     "train.learner.hidden=[32,32]", "train.learner.batch_size=32", "train.learner.utd=2",
     "train.learner.actor_every=2", "train.offline_capacity=4096",
 ]
