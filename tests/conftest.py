@@ -80,22 +80,40 @@ def sim():
     return SimPrograms()
 
 
+EXPERT_EPISODES = 3  # per task in the expert recording: 24 workspaces, one round of the longest time limit
+
+
 @pytest.fixture(scope="session")
-def expert_recording(sim):
-    """One scripted-expert episode per task (8 workspaces, one jitted program of 300 steps, failures kept), with
-    the recorder's stats and how many times the recorder was traced for it: test_demos.py's episodes, and the
-    demonstrations of the tiny run's test in test_train_resume.py (one recording for both: they run in one process,
-    see the scheduling below)."""
+def expert_rollouts(sim):
+    """The scripted expert on fresh layouts, EXPERT_EPISODES per task (24 workspaces, one jitted program of the
+    longest time limit, 400 steps, failures kept), recorded: the episodes (task-major), the recorder's per-task
+    stats (attempts, successes, ...) and how many times the recorder was traced for it. test_demos.py checks the
+    expert's success on them and the recording; one episode per task (``expert_recording``) are the demonstrations
+    of test_demos.py and of the tiny run's test in test_train_resume.py (one recording for all: they run in one
+    process, see the scheduling below). The one program of the suite that runs long enough to be compiled at
+    XLA's default optimisation level rather than level 0 (2 cores, alone, as an evaluator of the same size:
+    compile 24.6 -> 44.3 s, run 42.5 -> 11.3 s)."""
     import warnings
 
     from findjax.policy import demos as D
 
     traces0 = D._TRACES["record"]
-    with warnings.catch_warnings():  # one round only: a task whose start went unstable is left out (warned)
+    with warnings.catch_warnings():  # one round only: a task whose start went unstable is left short (warned)
         warnings.simplefilter("ignore", RuntimeWarning)
-        eps, stats = D.record_demos(sim.ws, jax.random.PRNGKey(0), 1, num_workspaces=8, horizon=300,
-                                    keep_failed=True, return_stats=True, max_rounds=1)
+        eps, stats = D.record_demos(sim.ws, jax.random.PRNGKey(0), EXPERT_EPISODES, num_workspaces=8 * EXPERT_EPISODES,
+                                    keep_failed=True, return_stats=True, max_rounds=1,
+                                    compiler_options={"xla_backend_optimization_level": 2})
     return eps, stats, D._TRACES["record"] - traces0
+
+
+@pytest.fixture(scope="session")
+def expert_recording(expert_rollouts):
+    """The first recorded episode of each task (``expert_rollouts``), the stats and the trace count."""
+    eps, stats, traces = expert_rollouts
+    first = {}
+    for e in eps:
+        first.setdefault(e["task"], e)
+    return [e for e in eps if first[e["task"]] is e], stats, traces
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,5 @@
-"""The scripted experts, the imperfect base policy and the persistent loop, on small CPU batches."""
+"""The imperfect base policy and the persistent loop, on small CPU batches (the scripted experts' success:
+test_demos.py, on conftest.py's expert recording)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,41 +7,12 @@ import pytest
 
 from findjax.agent import curriculum as C
 from findjax.agent import feasibility as F
-from findjax.agent.evaluate import make_evaluator
-from findjax.agent.loop import LoopParams, make_loop
+from findjax.agent.loop import make_loop
 from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy, task_bias
 from findjax.sim import layout as L
 from findjax.tasks import INVERSE
 
-EPISODES = 3  # per task in the expert test: 24 workspaces, one compiled program
 W, T = 4, 250  # the loop test: 4 workspaces for 5 s
-
-
-@pytest.fixture(scope="module")
-def expert_eval(sim):
-    """24 workspaces for the longest time limit (400 steps): the one program of the suite that runs long enough to
-    be compiled at XLA's default optimisation level rather than conftest.py's level 0 (2 cores, alone: compile
-    24.6 -> 44.3 s, run 42.5 -> 11.3 s)."""
-    reset, act = make_base_policy(Imperfection.perfect())
-    evaluate = jax.jit(make_evaluator(sim.ws, reset, act, EPISODES),
-                       compiler_options={"xla_backend_optimization_level": 2})
-    return evaluate(jax.random.PRNGKey(1))
-
-
-# Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;
-# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail here until then): that is where the
-# per-task bar is measured. 3 layouts per task cannot show 95 % per task; the physics is chaotic, so which of them
-# fail changes with the CPU's float code (an AMD EPYC without AVX-512 failed unhang on one of these 3 layouts, the
-# machines before it none, the same commit). What 24 episodes can show: no task broken (at least 2 of its 3) and
-# no broad regression (at most 2 failures in 24). At a true rate of 98 % on every task that fails by chance with
-# probability ~2 %, at the worst measured task's 96.2 % ~9 %; a task at 50 % fails it in at least half of the
-# layout draws and a task at 0 % always. A failure is a prompt to measure (experiments/calibrate_base.py).
-@pytest.mark.parametrize("task", range(8))
-def test_scripted_expert_solves_every_task(expert_eval, task):
-    assert np.asarray(expert_eval.feasible)[task].all()
-    succ = np.asarray(expert_eval.success)
-    assert succ[task].sum() >= EPISODES - 1, (task, succ.sum(axis=1))
-    assert succ.size - succ.sum() <= 2, succ.sum(axis=1)
 
 
 @pytest.fixture(scope="module")

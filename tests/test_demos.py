@@ -23,19 +23,21 @@ from findjax.tasks import INSTRUCTIONS, NUM_TASKS
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-HORIZON = 300  # the recording's sizes (conftest.py's expert_recording)
-N_WS = 8
+HORIZON = D.DEFAULT_HORIZON  # the recording's length (conftest.py's expert_rollouts: the longest time limit)
+N_WS = 8  # episodes per relabelling chunk of the perfect expert's tests (the demonstrations: one per task)
 
 
 @pytest.fixture(scope="module")
-def recorded(expert_recording):
-    """One episode per task (N_WS workspaces, one jitted program of HORIZON steps), failures kept (conftest.py)."""
-    return expert_recording
+def recorded(expert_rollouts):
+    """EXPERT_EPISODES per task (8 x EXPERT_EPISODES workspaces, one jitted program of HORIZON steps), failures
+    kept (conftest.py)."""
+    return expert_rollouts
 
 
 @pytest.fixture(scope="module")
-def episodes(recorded):
-    return recorded[0]
+def episodes(expert_recording):
+    """The demonstrations of the tests below: the first recorded episode of each task."""
+    return expert_recording[0]
 
 
 @pytest.fixture(scope="module")
@@ -47,13 +49,16 @@ def dataset(tmp_path_factory, episodes):
 
 # --------------------------------------------------------------------------------------------- recording
 def test_recorded_episodes(recorded):
+    from conftest import EXPERT_EPISODES as E
+
     eps, stats, traces = recorded
     assert traces <= 1  # one program for every task mix (0 if an earlier test built it)
     got = [D.task_id(e["task"]) for e in eps]
-    assert got == sorted(set(got))  # task-major, one each
-    for t in set(range(NUM_TASKS)) - set(got):  # only an unstable / infeasible start may leave a task out
-        assert stats[D.NAMES[t]]["unstable"] + stats[D.NAMES[t]]["infeasible"] == 1
-    assert len(eps) >= NUM_TASKS - 2
+    assert got == sorted(got)  # task-major
+    for t in range(NUM_TASKS):  # only an unstable / infeasible start may leave a task short
+        st = stats[D.NAMES[t]]
+        assert got.count(t) == st["kept"] == st["attempts"] == E - st["unstable"] - st["infeasible"], (t, st)
+    assert len(eps) >= NUM_TASKS * E - 2
     for t, e in zip(got, eps):
         n = len(e["next.done"])
         assert 0 < n <= min(TIME_LIMIT[t], HORIZON)
@@ -67,12 +72,34 @@ def test_recorded_episodes(recorded):
         # the proprio's gripper-site position is z's ee_pos; its last entry is the previous gripper command
         np.testing.assert_allclose(e["observation.proprio"][:, 8:11], e["observation.state"][:, L.EE_POS], atol=1e-6)
         np.testing.assert_allclose(e["observation.proprio"][1:, 15], e["action"][:-1, 7], atol=1e-6)
-        st = stats[D.NAMES[t]]
-        assert st["kept"] == st["attempts"] == 1 and st["successes"] == int(e["next.reward"][-1])
+    for t in range(NUM_TASKS):
+        wins = sum(int(e["next.reward"][-1]) for tt, e in zip(got, eps) if tt == t)
+        assert stats[D.NAMES[t]]["successes"] == wins
     # the scripted expert solves the drawer tasks reliably, and stops (done) well before the time limit
     for t in (4, 5):
-        e = eps[got.index(t)]
-        assert e["next.reward"][-1] == 1.0 and len(e["next.done"]) < TIME_LIMIT[t]
+        for e in (e for tt, e in zip(got, eps) if tt == t):
+            assert e["next.reward"][-1] == 1.0 and len(e["next.done"]) < TIME_LIMIT[t]
+
+
+# Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;
+# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail until then): that is where the
+# per-task bar is measured. 3 layouts per task cannot show 95 % per task; the physics is chaotic, so which of them
+# fail changes with the CPU's float code (an AMD EPYC without AVX-512 failed unhang on one of these 3 layouts, the
+# machines before it none, the same commit). What 24 episodes can show: no task broken (at least 2 of its 3) and
+# no broad regression (at most 2 failures in 24). At a true rate of 98 % on every task that fails by chance with
+# probability ~2 %, at the worst measured task's 96.2 % ~9 %; a task at 50 % fails it in at least half of the
+# layout draws and a task at 0 % always. A failure is a prompt to measure (experiments/calibrate_base.py).
+# The episodes are conftest.py's recording: the recorder is the expert's rollout from fresh layouts where each
+# task is feasible, judged by the exact oracle at the episode's end (an unstable start counts as a failure).
+@pytest.mark.parametrize("task", range(NUM_TASKS))
+def test_scripted_expert_solves_every_task(recorded, task):
+    from conftest import EXPERT_EPISODES as E
+
+    eps, stats, _ = recorded
+    assert stats[D.NAMES[task]]["infeasible"] == 0  # every start was a start of its task
+    wins = {t: stats[D.NAMES[t]]["successes"] for t in range(NUM_TASKS)}
+    assert wins[task] >= E - 1, wins
+    assert NUM_TASKS * E - sum(wins.values()) <= 2, wins
 
 
 def _fake_recording(task, length, success_last, feasible=None, unstable=None, T=6):
@@ -123,7 +150,7 @@ def test_record_rounds_until_counts(monkeypatch):
         ok = np.where(task == 0, k % 2 == 1, True)
         return _fake_recording(task, [3] * len(task), ok)
 
-    monkeypatch.setattr(D, "_recorder", lambda ws, policy, n, h: fake)
+    monkeypatch.setattr(D, "_recorder", lambda ws, policy, n, h, opts=None: fake)
     eps, stats = D.record_demos(None, jax.random.PRNGKey(0), 2, policy=(None, None), num_workspaces=4, tasks=[0, 5],
                                 return_stats=True)
     assert [D.task_id(e["task"]) for e in eps] == [0, 0, 5, 5]

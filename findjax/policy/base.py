@@ -128,4 +128,6 @@ def make_base_policy(imp: Imperfection = Imperfection(), cfg: S.ExpertConfig = S
         action = action.at[:3].add(noise)
         return action, st._replace(expert=ex)
 
-    return reset, act
+    # jitted so that every program built from this pair (a training chunk, an evaluator, a relabelling) reuses one
+    # trace of the scripted policy (~1.5-2 s of Python each on CPU); XLA inlines them, the programs are unchanged
+    return jax.jit(reset), jax.jit(act)

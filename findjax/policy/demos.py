@@ -145,8 +145,10 @@ def default_policy():
 
 
 def make_recorder(ws, policy_reset: Callable, policy_act: Callable, num_workspaces: int,
-                  horizon: int = DEFAULT_HORIZON):
-    """``record(key, task [N] int32) -> Recording``, jitted; one program for every task mix."""
+                  horizon: int = DEFAULT_HORIZON, compiler_options: dict | None = None):
+    """``record(key, task [N] int32) -> Recording``, jitted (with XLA ``compiler_options``, e.g.
+    ``{"xla_backend_optimization_level": 2}`` in a process that compiles at a lower level); one program for every
+    task mix."""
     N, T = int(num_workspaces), int(horizon)
     if N <= 0 or T <= 0:
         raise ValueError(f"num_workspaces and horizon must be positive, got {N}, {T}")
@@ -188,13 +190,14 @@ def make_recorder(ws, policy_reset: Callable, policy_act: Callable, num_workspac
         feas = jnp.take_along_axis(F.feasibility(z0), task[:, None], 1)[:, 0]
         return Recording(sw(z), sw(prop), sw(a), sw(succ), length, feas, unstable, task)
 
-    return jax.jit(record)
+    return jax.jit(record, compiler_options=compiler_options)
 
 
-def _recorder(ws, policy, num_workspaces, horizon):
-    key = ("record", id(ws), policy[0], policy[1], num_workspaces, horizon)
+def _recorder(ws, policy, num_workspaces, horizon, compiler_options=None):
+    opts = tuple(sorted((compiler_options or {}).items()))
+    key = ("record", id(ws), policy[0], policy[1], num_workspaces, horizon, opts)
     if key not in _PROGRAMS:
-        _PROGRAMS[key] = (ws, make_recorder(ws, policy[0], policy[1], num_workspaces, horizon))
+        _PROGRAMS[key] = (ws, make_recorder(ws, policy[0], policy[1], num_workspaces, horizon, compiler_options))
     return _PROGRAMS[key][1]
 
 
@@ -243,13 +246,14 @@ def episodes_from_recording(rec: Recording, keep_failed: bool = False) -> list[d
 def record_demos(ws, key, episodes_per_task: int = 50, policy: tuple[Callable, Callable] | None = None, *,
                  num_workspaces: int = 64, horizon: int = DEFAULT_HORIZON, keep_failed: bool = False,
                  tasks: Sequence[int] | None = None, max_rounds: int | None = None, return_stats: bool = False,
-                 log: Callable[[str], Any] | None = None):
+                 log: Callable[[str], Any] | None = None, compiler_options: dict | None = None):
     """Record ``episodes_per_task`` episodes of each task (default all eight) with ``policy`` = (reset, act)
     (default: the scripted expert). Returns the episodes (dicts, see the module docstring), task-major in
     recording order; with ``return_stats`` also ``{task name: {attempts, successes, kept, infeasible, unstable}}``.
 
     A task that does not reach its count within ``max_rounds`` rounds (default: enough for a 5 % success rate)
-    is returned short, with a warning."""
+    is returned short, with a warning. ``compiler_options``: XLA options of the recording program
+    (``make_recorder``)."""
     if episodes_per_task <= 0:
         raise ValueError(f"episodes_per_task must be positive, got {episodes_per_task}")
     policy = default_policy() if policy is None else policy
@@ -257,7 +261,7 @@ def record_demos(ws, key, episodes_per_task: int = 50, policy: tuple[Callable, C
     if not task_list or min(task_list) < 0 or max(task_list) >= NUM_TASKS:
         raise ValueError(f"tasks must be ids in [0, {NUM_TASKS}), got {tasks}")
     N = int(num_workspaces)
-    rec = _recorder(ws, policy, N, int(horizon))
+    rec = _recorder(ws, policy, N, int(horizon), compiler_options)
     want = np.zeros(NUM_TASKS, int)
     want[task_list] = episodes_per_task
     if max_rounds is None:
