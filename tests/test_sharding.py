@@ -7,7 +7,7 @@ is finite, keeps the learner identical on every device and no device holds the w
 4-device run starts exactly where a 1-device sharded run of the same size starts (every workspace's scene, task and
 policy state, the learner, the curriculum); (4b, with FINDJAX_SHARDING_FULL=1 only) the 4-device chunk equals the
 1-device sharded chunk on every transition before the learner starts. (4b) costs a second MJX training program,
-~1.5 minutes of the suite's ~10 on 2 cores, for what (4a) and (2) check at their source: per-workspace keys
+~1.5 minutes on 2 cores (the whole suite: ~7), for what (4a) and (2) check at their source: per-workspace keys
 ``split(key, W)[g]`` whatever the device count, the curriculum's outcomes in global order. Run it when changing
 the loop's random draws or the sharding. Cold, the subprocess compiles one MJX training program; warm, the
 persistent compilation cache (inherited from the parent's environment, see conftest.py) makes it fast.
