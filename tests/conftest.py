@@ -149,7 +149,8 @@ def pytest_collection_modifyitems(config, items):
 
 # ----------------------------------------------------------------------------- where the suite's time goes
 # FINDJAX_COMPILE_LOG=DIR: every test process writes DIR/<worker>.tsv, one row per jax tracing / lowering /
-# compilation message (jax_log_compiles) with the test it happened in, for finding the programs the suite pays for.
+# compilation message (jax_log_compiles) with the test it happened in, for finding the programs the suite pays for
+# (summed per file and listed by scripts/compile_log_summary.py DIR).
 _COMPILE_LOG = os.environ.get("FINDJAX_COMPILE_LOG")
 _current_test = ["(collection)"]
 

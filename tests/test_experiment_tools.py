@@ -429,3 +429,28 @@ def test_sac_baseline_arguments_are_checked_before_anything_runs(capsys):
         assert name in capsys.readouterr().err, argv
     a = mod.parse(["--task", "stack", "--hidden", "64,64", "--dense"])
     assert a.task == "stack" and a.hidden == (64, 64) and a.dense and a.time_budget == float("inf")
+
+
+def test_compile_log_summary_sums_per_file_and_lists_the_longest(tmp_path, capsys):
+    """scripts/compile_log_summary.py (the README's account of where the suite's time goes) on hand-made logs of
+    two workers: per-file sums of tracing / lowering / compiling, the total, the compilations over --min-s."""
+    spec = importlib.util.spec_from_file_location("cls", ROOT / "scripts" / "compile_log_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a = "tests/test_a.py::t1"
+    (tmp_path / "gw0.tsv").write_text(
+        f"1.0\t{a}\tFinished tracing chunk for jit in 2.5 sec\n"
+        f"2.0\t{a}\tFinished jaxpr to MLIR module conversion jit(chunk) in 1.0 sec\n"
+        f"3.0\t{a}\tFinished XLA compilation of jit(chunk) in 40.0 sec\n"
+        f"4.0\t{a}\tCompiling jit(chunk) with global shapes and types (...)\n"  # not a timing: ignored
+        "bad line\n")
+    (tmp_path / "gw1.tsv").write_text("5.0\ttests/test_b.py::t2\tFinished XLA compilation of jit(step) in 3.5 sec\n")
+    assert mod.main([str(tmp_path), "--top", "2", "--min-s", "5"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = {ln.split()[0]: [float(x) for x in ln.split()[1:]] for ln in out[1:4]}
+    assert row["tests/test_a.py"] == [2.5, 1.0, 40.0, 43.5] and row["tests/test_b.py"] == [0.0, 0.0, 3.5, 3.5]
+    assert row["total"] == [2.5, 1.0, 43.5, 47.0]
+    assert out[5].startswith("1 XLA compilations of >= 5 s (40.0 s)")
+    assert "jit(chunk)" in out[6] and "gw0" in out[6] and "jit(step)" in out[7]
+    with pytest.raises(SystemExit, match="no .tsv files"):
+        mod.main([str(tmp_path / "empty")])
