@@ -58,16 +58,22 @@ def test_cpu_flag_respects_user_choice():
     assert findjax._xla.needs_cpu_flag()
 
 
+def _committed(jitted):
+    """``jitted`` with its inputs placed on the device first: jit keys its cache on whether an array is committed
+    to a device (``put_data``'s and jitted outputs are, a slice or a fresh ``jnp`` array is not), so calls with
+    mixed inputs would compile one program each."""
+    dev = jax.devices()[0]
+    return lambda *args: jitted(*jax.device_put(args, dev))
+
+
 @pytest.fixture(scope="module")
 def physics_200(sim):
     """jitted: 200 physics steps of one unbatched MjData with a force ``f`` held on the drawer's joint (0: none).
-    One program for the C MuJoCo comparison and the drawer test: the data of ``put_data`` and of ``Workspace.init``
-    have the same structure, and both are placed on the device first (jit keys on whether an array is committed to
-    a device, which ``put_data``'s are and a slice of a jitted output is not)."""
-    ws, dev = sim.ws, jax.devices()[0]
-    run = jax.jit(lambda x, f: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
-        qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x))
-    return lambda x, f: run(jax.device_put(x, dev), jax.device_put(f, dev))
+    One program for the C MuJoCo comparison and the drawer test (the data of ``put_data`` and of
+    ``Workspace.init`` have the same structure)."""
+    ws = sim.ws
+    return _committed(jax.jit(lambda x, f: jax.lax.fori_loop(0, 200, lambda i, y: mjx.step(ws.model, y.replace(
+        qfrc_applied=y.qfrc_applied.at[ws.drawer_qadr].set(f))), x)))
 
 
 def test_mjx_matches_c_mujoco_200_steps(sim, physics_200):
@@ -247,10 +253,8 @@ def test_layout_from_z_reads_back_the_layout(sim):
 @pytest.fixture(scope="module")
 def restart(sim):
     """jitted, batched ``Workspace.restart(state, object_qpos, relayout, home)``: what the loop runs between
-    episodes, and what ``home_arm`` (relayout off) and ``relayout`` (home off) call; one program for both tests
-    (inputs placed on the device first: jit keys on whether an array is committed, see physics_200)."""
-    run, dev = jax.jit(jax.vmap(sim.ws.restart)), jax.devices()[0]
-    return lambda *args: run(*jax.device_put(args, dev))
+    episodes, and what ``home_arm`` (relayout off) and ``relayout`` (home off) call; one program for both tests."""
+    return _committed(jax.jit(jax.vmap(sim.ws.restart)))
 
 
 def test_home_arm_moves_only_the_arm_of_selected_workspaces(sim, restart):
