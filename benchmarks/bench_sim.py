@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from findjax.sim.demo import fresh_states, make_rollout
+from findjax.sim.rollout import fresh_states, make_rollout
 from findjax.sim.layouts import sample_layout
 from findjax.sim.workspace import Workspace
 

@@ -24,9 +24,9 @@ import numpy as np
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
-from findjax.agent.loop import TIME_LIMIT
+from findjax.tasks import TIME_LIMIT
 from findjax.policy import scripted as S
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim.layouts import sample_layout
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES

@@ -28,10 +28,11 @@ import jax
 import numpy as np
 
 from findjax.agent import feasibility as F
-from findjax.agent.loop import CATEGORIES, LoopParams, make_loop
+from findjax.agent.loop import LoopParams, make_loop
+from findjax.tasks import CATEGORIES, UNSTABLE_PHYSICS
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.policy.scripted import ExpertConfig
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import rotations as rot
 from findjax.sim.workspace import Thresholds, Workspace
 from findjax.tasks import NAMES
@@ -399,7 +400,7 @@ def explain_recoveries(r: dict) -> None:
     objs = (("cube a", L.CUBE_A_POS, L.CUBE_A_QUAT), ("cube b", L.CUBE_B_POS, L.CUBE_B_QUAT),
             ("mug", L.MUG_POS, L.MUG_QUAT))
     tz, twp, ta = r["trace_z"], r["trace_wp"], r["trace_action"]
-    reach, unstable = CATEGORIES.index("outside reachable workspace"), CATEGORIES.index("unstable physics")
+    reach, unstable = CATEGORIES.index("object outside reachable workspace"), UNSTABLE_PHYSICS
     sel = np.flatnonzero(r["intervention"] & np.isin(r["category"], (reach, unstable)))
     print(f"recoveries for an object out of reach or unstable physics, step by step: {len(sel)}")
     for i in sel:

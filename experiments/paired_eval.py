@@ -15,20 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
 import numpy as np
 
-from findjax.analysis import _t95
+from findjax.analysis.intervals import mean_ci95
 
 
-def mean_ci(x) -> tuple[float, float]:
-    """Mean and the 95 % interval's half-width over seeds (nan for one seed)."""
-    x = np.asarray(x, float)
-    if len(x) < 2:
-        return float(x.mean()), math.nan
-    return float(x.mean()), _t95(len(x) - 1) * float(np.std(x, ddof=1)) / math.sqrt(len(x))
+
 
 
 def _by_variant(members) -> dict[str, dict[int, float]]:
@@ -44,7 +38,7 @@ def evals_table(records) -> list[str]:
         rows.setdefault((r["variant"], int(r["online_steps"])), {})[int(r["seed_index"])] = float(r["mean_success"])
     lines = ["| variant | online steps | per seed | mean | 95 % interval |", "|---|---:|---|---:|---:|"]
     for (v, step), seeds in sorted(rows.items()):
-        m, h = mean_ci([seeds[s] for s in sorted(seeds)])
+        m, h = mean_ci95([seeds[s] for s in sorted(seeds)])
         lines.append(f"| {v} | {step} | {', '.join(f'{seeds[s]:.3f}' for s in sorted(seeds))} | {m:.3f} | "
                      f"+- {h:.3f} |")
     return lines
@@ -63,7 +57,7 @@ def paired_table(a: dict, b: dict) -> list[str]:
         x, y = np.array([va[v][s] for s in seeds]), np.array([vb[v][s] for s in seeds])
         for s, xi, yi in zip(seeds, x, y):
             lines.append(f"| {v} | {s} | {xi:.3f} | {yi:.3f} | {100 * (xi - yi):+.1f} |")
-        (mx, hx), (my, hy), (md, hd) = mean_ci(x), mean_ci(y), mean_ci(100 * (x - y))
+        (mx, hx), (my, hy), (md, hd) = mean_ci95(x), mean_ci95(y), mean_ci95(100 * (x - y))
         lines.append(f"| {v} | mean, 95 % interval | {mx:.3f} +- {hx:.3f} | {my:.3f} +- {hy:.3f} | "
                      f"{md:+.1f} +- {hd:.1f} |")
     return lines
@@ -82,7 +76,7 @@ def variants_table(final: dict) -> list[str]:
         if set(seeds) != set(ref):
             raise ValueError(f"variant {v!r}: not the same seeds as {names[0]!r}")
         x = np.array([by[v][s] for s in seeds])
-        (m, h), (md, hd) = mean_ci(x), mean_ci(100 * (x - np.array([ref[s] for s in seeds])))
+        (m, h), (md, hd) = mean_ci95(x), mean_ci95(100 * (x - np.array([ref[s] for s in seeds])))
         lines.append(f"| {v} | {m:.3f} +- {h:.3f} | {md:+.1f} +- {hd:.1f} | "
                      f"{', '.join(f'{y:.3f}' for y in x)} |")
     tasks = list(final["members"][0]["success"])

@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from findjax.agent.loop import LoopParams, make_loop
-from findjax.agent.stats import PAPER_TABLE1, autonomy_stats, format_table
+from findjax.analysis.table1 import PAPER_TABLE1, autonomy_stats, format_table
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES

@@ -38,7 +38,7 @@ import numpy as np
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
-from findjax.agent.loop import TIME_LIMIT
+from findjax.tasks import TIME_LIMIT
 from findjax.policy.base import Imperfection, make_base_policy, task_bias
 from findjax.policy.scripted import ExpertConfig
 from findjax.rl import config as rl_config

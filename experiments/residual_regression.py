@@ -36,13 +36,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from findjax.agent.evaluate import make_evaluator, sample_task_layouts, task_rates
-from findjax.agent.loop import TIME_LIMIT
+from findjax.tasks import TIME_LIMIT
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.rl import adam as adam_lib
 from findjax.rl import encoders as E
 from findjax.rl import networks
 from findjax.rl.redq import make_learner
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.run import resolve_run

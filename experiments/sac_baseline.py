@@ -4,7 +4,7 @@ FIND's tasks, on the same card and for the same wall-clock as a FIND run.
     python experiments/sac_baseline.py --time-budget 450 --out sac.json             # all eight tasks, one policy
     python experiments/sac_baseline.py --task open_drawer --dense --time-budget 120 --out sac_drawer.json
 
-The environment is ``findjax.sim.brax_env.FindTaskEnv``: the same scene, MJX physics and exact oracle judge as the
+The environment is ``findjax.baselines.brax_env.FindTaskEnv``: the same scene, MJX physics and exact oracle judge as the
 FIND loop, a fresh feasible start at every reset (biased towards the task's start condition), the sparse judge
 reward (``--dense`` adds the shaping term, minus 0.1 x the gripper's distance to the task object in metres), the
 4-D delta action (gripper-site motion bounded by the workspace's per-step limit, gripper command). ``--task all``
@@ -34,7 +34,7 @@ import findjax  # noqa: F401  (CPU XLA flags before jax starts)
 import jax
 import numpy as np
 
-from findjax.agent.loop import TIME_LIMIT
+from findjax.tasks import TIME_LIMIT
 from findjax.tasks import NAMES, task_id
 
 
@@ -88,7 +88,7 @@ def run(a: argparse.Namespace) -> dict:
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac
 
-    from findjax.sim.brax_env import FindTaskEnv, brax_jax_compat
+    from findjax.baselines.brax_env import FindTaskEnv, brax_jax_compat
 
     task = None if a.task == "all" else task_id(a.task)
     length = a.episode_length or (max(TIME_LIMIT) if task is None else TIME_LIMIT[task])

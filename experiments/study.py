@@ -45,26 +45,22 @@ STUDIES = {
 
 def final_eval_table(rec: dict) -> list[dict]:
     """One row per variant from ``final_eval.json``: mean over seeds, 95 % interval (t over seeds), per seed."""
-    import math
-
     import numpy as np
-    from findjax.analysis import _t95
+    from findjax.analysis.intervals import ci95
 
     by: dict[str, list[float]] = {}
     for m in rec["members"]:
         by.setdefault(m["variant"], []).append(m["mean_success"])
-    def ci(x):
-        return _t95(len(x) - 1) * float(np.std(x, ddof=1)) / math.sqrt(len(x)) if len(x) > 1 else math.nan
-
-    return [{"variant": v, "seeds": len(x), "mean": float(np.mean(x)), "ci95": ci(x),
+    return [{"variant": v, "seeds": len(x), "mean": float(np.mean(x)), "ci95": ci95(x),
              "per_seed": [round(float(y), 4) for y in x]} for v, x in by.items()]
 
 
 def write_results(out: pathlib.Path, study: str, figures: bool = True) -> dict:
-    from findjax import analysis
-    from findjax.agent.stats import format_table, stats_from_run
+    from findjax.analysis import figures as analysis
+    from findjax.io.runs import load_run
+    from findjax.analysis.table1 import format_table, stats_from_run
 
-    run = analysis.load_run(out)
+    run = load_run(out)
     figures = analysis.plot_run(run, out / "figures") if figures else []
     table = analysis.final_table(run)
     try:

@@ -20,7 +20,8 @@ import tempfile
 
 import numpy as np
 
-from findjax.analysis import learning_curves, load_run
+from findjax.analysis.figures import learning_curves
+from findjax.io.runs import load_run
 
 
 def _open(path: str) -> tuple[pathlib.Path, tempfile.TemporaryDirectory | None]:

@@ -1,4 +1,5 @@
-"""FIND's task library: eight tasks in four reversible pairs, the paper's instructions verbatim."""
+"""FIND's task vocabulary: the eight tasks in four reversible pairs (the paper's instructions verbatim), their
+episode time limits, and the scene-recovery (intervention) categories of the paper's Table 1."""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -28,6 +29,20 @@ INVERSE = tuple(t.inverse for t in TASKS)
 BY_NAME = {t.name: t for t in TASKS}
 BY_INSTRUCTION = {t.instruction: t for t in TASKS}
 
+# per-task episode time limits in control steps of 20 ms: cube tasks 6 s, drawer 4 s, mug 8 s
+TIME_LIMIT: tuple[int, ...] = (300, 300, 300, 300, 200, 200, 400, 400)
+
+# scene-recovery categories, in the order of the paper's Table 1; the last has no real-robot counterpart
+CATEGORIES: tuple[str, ...] = (
+    "object dropped in unfavourable pose",
+    "difficult-to-separate objects",
+    "object outside reachable workspace",
+    "unstable physics (simulation only)",
+)
+ROBOT_CATEGORIES = CATEGORIES[:3]
+UNSTABLE_PHYSICS = 3
+
+assert len(TIME_LIMIT) == len(TASKS)
 assert all(TASKS[t.inverse].inverse == t.id for t in TASKS), "inverse pairs must be symmetric"
 assert all(t.id == i for i, t in enumerate(TASKS))
 

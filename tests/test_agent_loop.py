@@ -9,7 +9,7 @@ from findjax.agent import curriculum as C
 from findjax.agent import feasibility as F
 from findjax.agent.loop import make_loop
 from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy, task_bias
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.tasks import INVERSE
 
 W, T = 4, 250  # the loop test: 4 workspaces for 5 s

@@ -11,7 +11,7 @@ import pytest
 
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig, box_space, default_hparams
-from findjax.train import async_loop as A
+from findjax.robot import learner as A
 
 OBS = 3
 CFG = LearnerConfig(action_space=box_space((-1.0, -1.0), (1.0, 1.0)), encoder="identity", obs_dim=OBS,

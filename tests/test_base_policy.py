@@ -8,7 +8,7 @@ import pytest
 from findjax.agent.evaluate import sample_task_layouts
 from findjax.policy import scripted as S
 from findjax.policy.base import release_early
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 
 
 def _z_for(task):

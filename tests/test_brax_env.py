@@ -14,8 +14,8 @@ import pytest
 
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
-from findjax.sim import brax_env as B
-from findjax.sim import layout as L
+from findjax.baselines import brax_env as B
+from findjax.sim import scene as L
 from findjax.sim import layouts as LO
 from findjax.sim.workspace import DOWN_QUAT
 from findjax.tasks import NUM_TASKS, task_id

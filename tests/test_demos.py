@@ -10,14 +10,15 @@ import findjax  # noqa: F401
 import jax
 import jax.numpy as jnp
 
-from findjax.agent.loop import TIME_LIMIT
+from findjax import cli
+from findjax.tasks import TIME_LIMIT
 from findjax.io import lerobot as LR
 from findjax.policy import demos as D
 from findjax.policy.base import Imperfection
 from findjax.rl import encoders as E
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.tasks import INSTRUCTIONS, NUM_TASKS
 
 pa = pytest.importorskip("pyarrow")
@@ -342,12 +343,12 @@ def test_main_writes_the_dataset(tmp_path, monkeypatch, episodes, capsys):
 
     monkeypatch.setattr(D, "record_demos", fake_record)
     out = tmp_path / "demos"
-    assert D.main(["--episodes-per-task", "1", "--out", str(out), "--num-workspaces", "8"]) == 0
+    assert cli.main(["demos", "--episodes-per-task", "1", "--out", str(out), "--num-workspaces", "8"]) == 0
     assert seen["n"] == 1 and seen["num_workspaces"] == 8 and seen["keep_failed"] is False
     back = D.load_demos(out)
     assert len(back) == len(episodes)
     text = capsys.readouterr().out
     assert "open_drawer" in text and f"wrote {len(episodes)} episodes" in text
-    assert D.main(["--out", str(out)]) == 2  # exists, no --overwrite
-    assert D.main(["--out", str(out), "--overwrite", "--tasks", "open_drawer,close_drawer"]) == 0
+    assert cli.main(["demos", "--out", str(out)]) == 2  # exists, no --overwrite
+    assert cli.main(["demos", "--out", str(out), "--overwrite", "--tasks", "open_drawer,close_drawer"]) == 0
     assert seen["tasks"] == [4, 5]

@@ -5,7 +5,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import rotations as rot
 from findjax.sim.layouts import HANG_QUAT
 from findjax.tasks import NAMES
@@ -96,7 +96,7 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
     assert last == "episodes 5, mean of the per-task rates 50.0%, scene recoveries after 1 (20.00%)"
     # with the recovery's category and the scenes: the category line, and the episode that knocked the mug over
     # (the first unhang: hanging at its start, lying on its side at its end; the others keep it upright)
-    from findjax.sim import layout as L
+    from findjax.sim import scene as L
 
     z = np.zeros((5, L.Z_SIZE), np.float32)
     z[:, L.MUG_QUAT] = (1.0, 0.0, 0.0, 0.0)
@@ -106,7 +106,7 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
     z_end[0, L.MUG_QUAT] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # 90 deg about x
     lf.summarize({**r, "category": np.asarray([-1, -1, -1, 2, -1]), "z_pre": z_pre, "z_end": z_end})
     out = capsys.readouterr().out.splitlines()
-    assert out[-2] == "  outside reachable workspace: 1 (20.00%); after stack 1"
+    assert out[-2] == "  object outside reachable workspace: 1 (20.00%); after stack 1"
     assert out[-1] == "episodes that left the mug neither upright nor hanging: 1 (unhang_mug 1)"
 
 
@@ -255,9 +255,9 @@ def test_loop_failures_explains_unstable_and_unreachable_recoveries(capsys):
     lf.explain_recoveries(r)
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "recoveries for an object out of reach or unstable physics, step by step: 2"
-    assert out[1] == "  episode 0: cube_into_bowl after a fresh layout, unstable physics; waypoints 0:1 1:4"
+    assert out[1] == "  episode 0: cube_into_bowl after a fresh layout, unstable physics (simulation only); waypoints 0:1 1:4"
     assert out[2].startswith("    frozen from episode step 2 (waypoint 1)")
-    assert out[6] == "  episode 1: stack after cube_into_bowl, outside reachable workspace; waypoints 0:2 3:3"
+    assert out[6] == "  episode 1: stack after cube_into_bowl, object outside reachable workspace; waypoints 0:2 3:3"
     assert out[7].startswith("    cube b left the box at episode step 3 (waypoint 3)")
     assert "at (450, 500, 25) mm moving 450 mm per step" in out[7]
 
@@ -328,9 +328,9 @@ def test_residual_regression_scores_and_inputs():
 def test_paired_eval_tables_by_hand():
     """experiments/paired_eval.py (RESULTS.md's across-seed intervals): hand-worked means and t intervals."""
     mod = _load("paired_eval")
-    m, h = mod.mean_ci([0.6, 0.8])  # sd 0.1414, standard error 0.1, t(1) = 12.706
+    m, h = mod.mean_ci95([0.6, 0.8])  # sd 0.1414, standard error 0.1, t(1) = 12.706
     assert m == pytest.approx(0.7) and h == pytest.approx(1.2706, rel=1e-4)
-    assert np.isnan(mod.mean_ci([0.5])[1])
+    assert np.isnan(mod.mean_ci95([0.5])[1])
     recs = [{"variant": "full", "seed_index": s, "online_steps": 0, "mean_success": v} for s, v in ((1, 0.8), (0, 0.6))]
     assert mod.evals_table(recs)[-1] == "| full | 0 | 0.600, 0.800 | 0.700 | +- 1.271 |"
     mem = lambda vals: [{"variant": "full", "seed_index": s, "mean_success": v} for s, v in enumerate(vals)]  # noqa: E731

@@ -7,7 +7,7 @@ import pytest
 
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.tasks import BY_NAME, INVERSE, NAMES
 
 T = {n: BY_NAME[n].id for n in NAMES}

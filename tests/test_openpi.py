@@ -1,6 +1,6 @@
 """openpi websocket policy protocol: codec, client, chunking, failure cases, and wire compatibility with openpi-client.
 
-All servers are fakes on 127.0.0.1 (findjax.adapters.fakes); timeouts are a fraction of a second.
+All servers are fakes on 127.0.0.1 (tests/fakes.py); timeouts are a fraction of a second.
 """
 import subprocess
 import sys
@@ -9,7 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from findjax.adapters import fakes, msgpack_numpy, openpi
+import fakes
+from findjax.adapters import msgpack_numpy, openpi
 from findjax.adapters.robot import Observation
 
 try:  # openpi-client pins numpy<2; the test environment installs it with --no-deps
@@ -318,7 +319,7 @@ def test_adapters_import_lazily():
     code = (
         "import sys, findjax\n"
         "assert 'findjax.adapters' not in sys.modules\n"
-        "import findjax.adapters.openpi, findjax.adapters.vlm, findjax.adapters.robot, findjax.adapters.fakes\n"
+        "import findjax.adapters.openpi, findjax.adapters.vlm, findjax.adapters.robot\n"
         "heavy = [m for m in ('websockets', 'openai', 'cv2', 'jax', 'franky') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )

@@ -7,7 +7,7 @@ import pytest
 
 from findjax.policy import residual
 from findjax.rl import config, encoders, redq
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 
 # the hand-worked numbers below use a whole unit of quaternion range; the default is EE_QUAT_DELTA_RANGE
 SPACE = config.ee_pose_space((0.2, -0.4, 0.0), (0.8, 0.4, 0.6), delta_range=(0.3, 0.4, 0.3, 1, 1, 1, 1, 0.5))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from findjax.rl import encoders, networks
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 
 
 def test_layer_norm_matches_numpy():

@@ -8,16 +8,17 @@ from findjax.sim import render as RENDER  # noqa: I001  (first: headless GL defa
 import numpy as np
 import pytest
 
-from findjax.adapters import fakes
-from findjax.adapters import robot_loop as RL
+import fakes
+from findjax import tasks
+from findjax.robot import loop as RL
 from findjax.adapters.openpi import DROID_KEY_MAP, OpenPIClient
-from findjax.adapters.sim_robot import SimRobot
+from findjax.robot.sim_robot import SimRobot
 from findjax.adapters.vlm import VLMAgent, VLMConfig
-from findjax.agent import stats as ST
+from findjax.analysis import table1 as ST
 from findjax.io import lerobot as LR
 from findjax.rl.config import default_hparams
 from findjax.tasks import INSTRUCTIONS, TASKS
-from findjax.train.async_loop import AsyncConfig
+from findjax.robot.learner import AsyncConfig
 
 BACKEND, WHY = RENDER.gl_backend()
 pytestmark = pytest.mark.skipif(BACKEND is None, reason=WHY)
@@ -194,7 +195,7 @@ def test_interventions_recorded_with_category_table1(tmp_path, key):
     assert st.longest_run_episodes == 2 and st.total_steps == 3 * STEPS
     _, lines = _audit(summary)
     (iv,) = [ln for ln in lines if ln["type"] == "intervention"]
-    assert iv["after_episode"] == 1 and iv["category_name"] == ST.CATEGORIES[1] and "wedged" in iv["note"]
+    assert iv["after_episode"] == 1 and iv["category_name"] == tasks.CATEGORIES[1] and "wedged" in iv["note"]
     assert "interventions" in ST.format_table(st)
 
 

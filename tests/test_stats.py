@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from findjax.agent import stats as S
+from findjax import cli
+from findjax.analysis import table1 as S
 
 
 def test_hand_worked_two_workspaces():
@@ -87,7 +88,7 @@ def test_command_on_npz(tmp_path, capsys):
     p = tmp_path / "run.npz"
     np.savez(p, intervention=np.array([0, 1, 0, 0]), category=np.array([-1, 3, -1, -1]),
              steps=np.array([100, 100, 100, 100]))
-    assert S.main([str(p), "--seconds-per-step", "0.1"]) == 0
+    assert cli.main(["stats", str(p), "--seconds-per-step", "0.1"]) == 0
     out = capsys.readouterr().out
     assert "| interventions | 1 | 30 |" in out
     assert "| intervention ratio | 25.00% | 6.58% |" in out
@@ -96,4 +97,4 @@ def test_command_on_npz(tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     np.savez(bad, steps=np.array([1]))
     with pytest.raises(ValueError, match="intervention"):
-        S.main([str(bad)])
+        cli.main(["stats", str(bad)])

@@ -190,7 +190,7 @@ def test_time_budget_stops_resumably_and_still_evaluates(trainer, tmp_path):
 
 
 def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_path):
-    from findjax.agent.stats import stats_from_run
+    from findjax.analysis.table1 import stats_from_run
     from findjax.train import run
 
     out, summary = reference

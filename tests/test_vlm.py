@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from findjax import tasks
-from findjax.adapters import fakes, vlm
+import fakes
+from findjax.adapters import vlm
 
 KEY_ENV = "FINDJAX_TEST_VLM_KEY"
 KEY = "sk-test-9f8e7d6c5b4a-never-log-me"

@@ -1,6 +1,5 @@
 """VLM evaluation (the paper's Table 2) against a fake OpenAI-compatible server, and the labelled-set generator
 (scene images with F(z) labels, pre/post pairs with the oracle judge's labels)."""
-import argparse
 import json
 
 import findjax  # noqa: F401
@@ -10,8 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from findjax.adapters import fakes
-from findjax.adapters import vlm_eval as VE
+import fakes
+from findjax import cli
+from findjax.robot import vlm_eval as VE
 from findjax.adapters.vlm import VLMAgent, VLMConfig
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
@@ -115,9 +115,7 @@ def test_scores_accuracy_and_latency(labelled, monkeypatch):
 
 def test_cli_and_manifest_errors(labelled, tmp_path, monkeypatch):
     out, _, _ = labelled
-    ap = argparse.ArgumentParser()
-    sub = ap.add_subparsers(dest="cmd")
-    VE.register(sub)
+    ap = cli.build_parser()
     monkeypatch.setenv(KEY_ENV, "sk-eval")
     answers = [fakes.Ok(fakes.judge_answer(False))] * 3
     with fakes.FakeOpenAIServer(script=answers, lifetime_s=60) as srv:

@@ -11,7 +11,7 @@ import pytest
 from mujoco import mjx
 
 import findjax
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import rotations as rot
 from findjax.sim.layouts import ARRANGEMENTS, LayoutConfig, hanging_mug_pose, sample_layout
 from findjax.sim.workspace import DOWN_QUAT, check_action

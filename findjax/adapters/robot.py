@@ -2,7 +2,7 @@
 
 Pure numpy, no I/O: importing this module starts nothing and needs no robot driver.
 
-Conventions (shared with ``findjax.sim.layout``):
+Conventions (shared with ``findjax.sim.scene``):
 
 - poses are position (metres) + quaternion **w-x-y-z**, in the robot base frame;
 - ``Observation.gripper`` is the gripper *closure* in [0, 1] (0 = open, 1 = closed), which is DROID's
@@ -414,3 +414,20 @@ class FrankyRobot:
         f = self._franky
         stop = f.JointVelocityStopMotion() if self.convention == "joint_velocity" else f.CartesianStopMotion()
         self._robot.move(stop)
+
+
+def opencv_camera(index: str):
+    """A camera read through OpenCV (device index or path/URL): ``read() -> uint8 [H, W, 3]`` RGB."""
+    import cv2
+
+    cap = cv2.VideoCapture(int(index) if index.isdigit() else index)
+    if not cap.isOpened():
+        raise RuntimeError(f"camera {index!r} could not be opened")
+
+    def read():
+        ok, bgr = cap.read()
+        if not ok:
+            raise RuntimeError(f"camera {index!r} gave no frame")
+        return bgr[..., ::-1].copy()
+
+    return read

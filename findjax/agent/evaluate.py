@@ -15,8 +15,8 @@ import jax.numpy as jnp
 
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
-from findjax.agent.loop import TIME_LIMIT
-from findjax.sim import layout as L
+from findjax.tasks import TIME_LIMIT
+from findjax.sim import scene as L
 from findjax.sim.layouts import ARRANGEMENTS, LayoutConfig, sample_layout
 from findjax.sim.workspace import Workspace
 

@@ -1,6 +1,6 @@
 """Feasibility F(z): which of the eight tasks can start from a scene, as a vectorised, jittable boolean mask.
 
-F reads only the scene-state vector z (layout in ``findjax.sim.layout``). The simulator (or a robot's
+F reads only the scene-state vector z (layout in ``findjax.sim.scene``). The simulator (or a robot's
 perception) computes the 0/1 relation flags with its own geometric thresholds (``findjax.sim.workspace.Thresholds``);
 here they are combined into predicates. A flag counts as set when its value is > 0.5. The drawer uses the
 simulator's two flags ``drawer_open`` (opening >= open threshold) and ``drawer_closed`` (opening <= closed
@@ -52,7 +52,7 @@ import findjax  # noqa: F401  (CPU XLA flags before jax starts)
 import jax
 import jax.numpy as jnp
 
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.tasks import NUM_TASKS
 
 assert NUM_TASKS == 8

@@ -47,14 +47,11 @@ import jax.numpy as jnp
 from findjax.agent import curriculum as C
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim.layouts import LayoutConfig, sample_layout
 from findjax.sim.workspace import Workspace, WorkspaceState
+from findjax.tasks import TIME_LIMIT
 
-# per-task episode time limits, control steps of 20 ms: cube tasks 6 s, drawer 4 s, mug 8 s
-TIME_LIMIT = (300, 300, 300, 300, 200, 200, 400, 400)
-CATEGORIES = ("dropped in unfavourable pose", "difficult to separate", "outside reachable workspace",
-              "unstable physics")
 
 
 class LoopParams(NamedTuple):

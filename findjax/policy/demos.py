@@ -6,7 +6,7 @@ Recording (:func:`record_demos`): ``num_workspaces`` workspaces run in ONE jitte
 (:func:`make_recorder`); the task of every workspace is a traced ``[N]`` array, so every round reuses the same
 compiled program whatever the task mix. Each workspace starts from a fresh layout where its task is feasible
 (``findjax.agent.evaluate.TASK_LAYOUTS``, selected by the traced task), the policy acts until it signals ``done``
-or the task's time limit (``findjax.agent.loop.TIME_LIMIT``, capped at ``horizon``) passes; the program runs to
+or the task's time limit (``findjax.tasks.TIME_LIMIT``, capped at ``horizon``) passes; the program runs to
 the horizon (a finished workspace holds its last action) and the host cuts each episode at its end. The episode is
 judged as the reset-free loop judges it: the exact oracle ``judge(z_first, z_after_last_action, task)``. Rounds
 are repeated, with the workspaces re-assigned to the tasks still short of ``episodes_per_task`` (weighted by their
@@ -19,7 +19,7 @@ Per-episode arrays (one dict per episode, time leading, ``T`` = steps until the 
 =====================  ===============  ===============================================================================
 key                    dtype, shape     meaning
 =====================  ===============  ===============================================================================
-observation.state      float32 [T, 53]  the scene-state vector z before each action (``findjax.sim.layout``)
+observation.state      float32 [T, 53]  the scene-state vector z before each action (``findjax.sim.scene``)
 observation.proprio    float32 [T, 16]  ``Workspace.proprio``: 7 joint positions, gripper opening, gripper-site
                                         position (3), hand quaternion (4), last gripper command. The full robot
                                         proprioception a real recording would hold; the learner's 4-D sim proprio
@@ -56,10 +56,7 @@ last frame's, because a LeRobot episode has no frame after its last action.
 """
 from __future__ import annotations
 
-import argparse
 import math
-import os
-import sys
 import time
 import warnings
 from typing import Any, Callable, NamedTuple, Sequence
@@ -73,10 +70,10 @@ import jax.numpy as jnp
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
 from findjax.agent.evaluate import TASK_LAYOUTS
-from findjax.agent.loop import TIME_LIMIT
+from findjax.tasks import TIME_LIMIT
 from findjax.rl import encoders as E
 from findjax.rl import replay as R
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim.layouts import LayoutConfig, sample_layout
 from findjax.tasks import INSTRUCTIONS, NAMES, NUM_TASKS, task_id
 
@@ -623,44 +620,3 @@ def summarize(episodes: Sequence[dict], stats: dict | None = None) -> list[dict]
             row.update(attempts=s["attempts"], success_rate=round(s["successes"] / max(s["attempts"], 1), 3))
         rows.append(row)
     return rows
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="findjax demos", description="Record scripted-expert demonstrations and "
-                                "write them as a LeRobot v3.0 dataset.")
-    p.add_argument("--episodes-per-task", type=int, default=50, help="episodes per task (paper: 50)")
-    p.add_argument("--out", required=True, help="dataset root directory")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-workspaces", type=int, default=64, help="workspaces simulated at once")
-    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help="control steps per round (50 Hz)")
-    p.add_argument("--keep-failed", action="store_true", help="keep episodes the oracle judged failures")
-    p.add_argument("--max-rounds", type=int, default=None)
-    p.add_argument("--tasks", default=None, help="comma-separated task names (default: all eight)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
-    a = p.parse_args(argv)
-    if os.path.exists(a.out) and not a.overwrite:
-        print(f"findjax demos: {a.out} exists (pass --overwrite to replace it)", file=sys.stderr)
-        return 2
-    tasks = None if a.tasks is None else [task_id(s.strip()) for s in a.tasks.split(",") if s.strip()]
-    from findjax.sim.workspace import Workspace
-
-    t0 = time.perf_counter()
-    ws = Workspace()
-    episodes, stats = record_demos(ws, jax.random.PRNGKey(a.seed), a.episodes_per_task, num_workspaces=a.num_workspaces,
-                                   horizon=a.horizon, keep_failed=a.keep_failed, tasks=tasks,
-                                   max_rounds=a.max_rounds, return_stats=True, log=lambda s: print(s, flush=True))
-    if not episodes:
-        print("findjax demos: no episode kept; nothing written", file=sys.stderr)
-        return 1
-    save_demos(a.out, episodes, overwrite=a.overwrite)
-    print(f"{'task':18s} {'episodes':>8s} {'transitions':>11s} {'mean_len':>8s} {'attempts':>8s} {'success':>7s}")
-    for r in summarize(episodes, stats):
-        print(f"{r['task']:18s} {r['episodes']:8d} {r['transitions']:11d} {r['mean_length']:8.1f} "
-              f"{r.get('attempts', 0):8d} {r.get('success_rate', 0.0):7.3f}")
-    print(f"wrote {len(episodes)} episodes, {sum(len(e['next.done']) for e in episodes)} frames to {a.out} "
-          f"({time.perf_counter() - t0:.0f} s, {jax.devices()[0]})")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from findjax.agent import feasibility as F
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import rotations as rot
 from findjax.sim.layouts import BOWL_CENTER as BOWL, BOWL_SLOT, HANG_QUAT
 from findjax.sim.workspace import DOWN_QUAT

@@ -3,7 +3,7 @@
 ``apply(params, obs, key=None) -> features [..., feature_dim]``; ``key`` turns on training-time augmentation
 (the image encoder's DrQ random shift); ``None`` is the deterministic path used to act and for targets' inputs.
 
-- ``"state"``: the simulation's default. ``obs`` is the scene-state vector z (``findjax.sim.layout``, Z_SIZE = 53);
+- ``"state"``: the simulation's default. ``obs`` is the scene-state vector z (``findjax.sim.scene``, Z_SIZE = 53);
   features = :func:`state_features` (object poses relative to the gripper, drawer and gripper openings, relation
   flags). No parameters.
 - ``"image"``: a small CNN in pure JAX over the two camera views, ``obs`` uint8 ``[..., V, H, W, C]``; one conv
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from findjax.rl import networks
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 
 Params = Any
 

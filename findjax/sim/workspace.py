@@ -40,7 +40,7 @@ with contextlib.redirect_stdout(sys.stderr):
     from mujoco import mjx
 
 from findjax import _lapack
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import rotations as rot
 
 # MJX's step factors two batched 28 x 28 matrices side by side; with jaxlib 0.10 on CPU that can deadlock XLA's
@@ -217,7 +217,7 @@ class Workspace:
           open, the held action home; the objects and the drawer keep their positions and velocities, so an
           object still in the hand is let go where it is, and the counters (``unstable``, ``bad_action``, ``t``)
           are kept. The way home is not simulated: a robot's retract (up, then home;
-          ``findjax.adapters.sim_robot.SimRobot.go_home`` servos it) is assumed to touch nothing.
+          ``findjax.robot.sim_robot.SimRobot.go_home`` servos it) is assumed to touch nothing.
 
         Neither: the workspace untouched. ``relayout`` wins where both are set."""
         d = state.data
@@ -320,7 +320,7 @@ class Workspace:
         return state.data.site_xpos[self.ee_site], state.data.xquat[self.hand_body]
 
     def scene_state(self, state: WorkspaceState) -> jax.Array:
-        """The scene-state vector z (layout in ``findjax.sim.layout``)."""
+        """The scene-state vector z (layout in ``findjax.sim.scene``)."""
         th = self.th
         d = state.data
         q = d.qpos

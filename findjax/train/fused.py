@@ -33,7 +33,7 @@ from findjax.policy.base import Imperfection, make_base_policy
 from findjax.policy.residual import make_residual_policy
 from findjax.rl import encoders as E
 from findjax.rl import replay as R
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.rl.config import Hparams, LearnerConfig, ee_pose_space
 from findjax.rl.redq import LearnerState, make_learner
 from findjax.sim.layouts import LayoutConfig

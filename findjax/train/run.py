@@ -1,17 +1,6 @@
 """``findjax train`` / ``findjax sweep``: the host loop around the fused, jitted training chunk.
 
-One run folder holds everything a run produces:
-
-- ``config.json``   the resolved configuration (preset + overrides, every field), the members of the run (variant x
-                    seed) and the scale conventions;
-- ``metrics.jsonl`` one record per chunk and member: online steps, episodes, rolling success over the last K judged
-                    outcomes, the curriculum's per-task p_i, interventions by category, learner losses, throughput;
-- ``evals.jsonl``   one record per independent evaluation and member: per-task and mean oracle success over
-                    ``run.eval_rollouts`` fresh-layout episodes per task (no exploration, excluded from replay and
-                    curriculum), at step 0 and every ``run.eval_every`` online steps, and at the end;
-- ``checkpoints/``  the complete training state (parameters, optimiser states, targets, replays, curriculum, loop and
-                    simulator state, counters) every ``run.checkpoint_every`` chunks, atomic, no pickle;
-- ``summary.json``  the last records and the wall time.
+The run folder it writes is described (and read back) by ``findjax.io.runs``.
 
 Members: every variant (a named set of traced values: hparams and loop params) times every seed runs in ONE vmapped
 program, so a 3-variant x 5-seed study is one compiled chunk. Seed i of every variant uses the same key
@@ -35,8 +24,8 @@ import numpy as np
 
 from findjax.agent import curriculum as C
 from findjax.agent.evaluate import make_evaluator, task_rates
-from findjax.agent.stats import CATEGORIES
-from findjax.io.atomic import atomic_write_text
+from findjax.tasks import CATEGORIES
+from findjax.io import runs
 from findjax.io.checkpoint import CheckpointManager
 from findjax.io.metrics import MetricLogger
 from findjax.policy.base import make_base_policy
@@ -112,7 +101,7 @@ class Trainer:
 
     def __init__(self, res: Resolved, num_members: int, eval_horizon: int | None = None):
         """``eval_horizon`` cuts every independent-evaluation episode at that many steps instead of its task's time
-        limit (``findjax.agent.loop.TIME_LIMIT``, up to 400): for tests of the run's plumbing, where an evaluation
+        limit (``findjax.tasks.TIME_LIMIT``, up to 400): for tests of the run's plumbing, where an evaluation
         of full length is most of a tiny run's time. Results of such a trainer are not the policy's success."""
         cfg = res.train
         self.cfg, self.run_cfg, self.S, self.eval_horizon = cfg, res.run, num_members, eval_horizon
@@ -168,7 +157,6 @@ def _flat(rec: Mapping, prefix: str = "") -> dict:
     return out
 
 
-EPISODE_FIELDS = ("member", "workspace", "step", "task", "success", "reward", "intervention", "category", "steps")
 
 
 def chunk_episodes(ended: np.ndarray, task: np.ndarray, judged: np.ndarray, oracle: np.ndarray,
@@ -190,31 +178,6 @@ def chunk_episodes(ended: np.ndarray, task: np.ndarray, judged: np.ndarray, orac
            "oracle_success_this_chunk": float(oracle[t_idx, w_idx].mean()) if n else None,
            "tasks_sampled": np.bincount(tasks, minlength=len(NAMES)).tolist()}
     return rec, window
-
-
-def _save_episodes(path: pathlib.Path, m: Mapping, step0: int) -> None:
-    """Every episode that ended in the chunk, one row each (all members): the run's Table-1 record.
-
-    ``step`` is the vectorised step at which it ended, ``steps`` its length, ``reward`` the judge's verdict and
-    ``success`` the oracle's; ``intervention``/``category`` the scene recovery after it (category -1 if none)."""
-    from findjax.io.atomic import atomic_write
-
-    ended = np.asarray(m["ended"])  # [S, T, W]
-    s_i, t_i, w_i = np.nonzero(ended)
-    cols = {"member": s_i, "workspace": w_i, "step": t_i + step0 + 1}
-    for k, src in (("task", "task"), ("success", "success"), ("reward", "reward"), ("intervention", "intervention"),
-                   ("category", "category"), ("steps", "ep_len")):
-        cols[k] = np.asarray(m[src])[s_i, t_i, w_i]
-    atomic_write(path, lambda tmp: np.savez(open(tmp, "wb"), **{k: cols[k] for k in EPISODE_FIELDS}))
-
-
-def load_episodes(run_dir: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """All episode rows of a run folder (``episodes/chunk_*.npz``), in chunk order."""
-    files = sorted(pathlib.Path(run_dir, "episodes").glob("chunk_*.npz"))
-    if not files:
-        raise FileNotFoundError(f"{run_dir}: no episodes/chunk_*.npz")
-    parts = [dict(np.load(f, allow_pickle=False)) for f in files]
-    return {k: np.concatenate([p[k] for p in parts]) for k in EPISODE_FIELDS}
 
 
 def _member_keys(seed: int, rows: list[dict]) -> jax.Array:
@@ -277,7 +240,7 @@ def _broadcast(tree, n: int):
 
 def _transition_spec(cfg):
     from findjax.rl import replay as R
-    from findjax.sim import layout as L
+    from findjax.sim import scene as L
 
     return R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim, cfg.learner.act_dim)
 
@@ -318,10 +281,10 @@ def run(
     tr = trainer or Trainer(res, len(rows))
     evaluate = _run_evaluator(tr, res, len(rows))  # before anything is written
     outdir = pathlib.Path(out)
-    cfg_path = outdir / "config.json"
-    ckpts = CheckpointManager(outdir / "checkpoints", keep=res.run.keep_checkpoints)
+    cfg_path = outdir / runs.CONFIG
+    ckpts = CheckpointManager(outdir / runs.CHECKPOINTS, keep=res.run.keep_checkpoints)
     latest = ckpts.latest()
-    if not resume and (latest is not None or (outdir / "metrics.jsonl").exists()):
+    if not resume and (latest is not None or (outdir / runs.METRICS).exists()):
         raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
     if resume and not cfg_path.exists():
         raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
@@ -358,9 +321,9 @@ def run(
             raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
     outdir.mkdir(parents=True, exist_ok=True)
     if not resume:
-        atomic_write_text(cfg_path, json.dumps(config, indent=1))
+        runs.write_json(outdir, runs.CONFIG, config)
     if demo_info is not None:
-        atomic_write_text(outdir / "demos.json", json.dumps(demo_info, indent=1))
+        runs.write_json(outdir, runs.DEMOS, demo_info)
 
     keys = _member_keys(rc.seed, rows)
     chunk_keys, eval_keys = _fold(keys, CHUNK_STREAM), _fold(keys, EVAL_STREAM)
@@ -376,8 +339,8 @@ def run(
         start_chunk, windows, evals_done = restored.meta["chunk"], restored.meta["windows"], restored.meta["evals"]
     # resuming: drop what a killed process logged after its last checkpoint (everything, if it wrote none)
     resume_step = None if not resume else (start_chunk * W * cfg.chunk_steps if latest is not None else -1)
-    metrics_log = MetricLogger(outdir / "metrics.jsonl", resume_step=resume_step)
-    evals_log = MetricLogger(outdir / "evals.jsonl", resume_step=resume_step)
+    metrics_log = MetricLogger(outdir / runs.METRICS, resume_step=resume_step)
+    evals_log = MetricLogger(outdir / runs.EVALS, resume_step=resume_step)
 
     def do_eval(st, index: int, online: int):
         if evaluate is None:
@@ -450,7 +413,7 @@ def run(
                    "chunk_s": round(dt, 3), "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
             metrics_log.log(online, _flat(rec))
             rec_last.append(rec)
-        _save_episodes(outdir / "episodes" / f"chunk_{c:06d}.npz", m, c * cfg.chunk_steps)
+        runs.save_episodes(outdir, c, m, c * cfg.chunk_steps)
         prev = c * W * cfg.chunk_steps
         due = rc.eval_every > 0 and online // rc.eval_every > prev // rc.eval_every
         if due or c + 1 == rc.chunks:
@@ -483,14 +446,14 @@ def run(
                       "online_steps": chunks_done * W * cfg.chunk_steps, "chunks_done": chunks_done,
                       "chunks_planned": rc.chunks, "eval_s": round(time.perf_counter() - t0, 1),
                       "members": members}
-        atomic_write_text(outdir / "final_eval.json", json.dumps(final_eval, indent=1))
+        runs.write_json(outdir, runs.FINAL_EVAL, final_eval)
         if not quiet:
             print(f"final evaluation ({rc.final_eval_rollouts} per task, {final_eval['eval_s']} s): mean success "
                   f"{np.mean([m['mean_success'] for m in members]):.3f}", flush=True)
     summary = {"run": str(outdir), "chunks_done": chunks_done, "stopped_by_budget": stopped_by_budget,
                "members": rows, "last_metrics": rec_last, "last_eval": last_eval, "final_eval": final_eval,
                "wall_s_this_process": round(time.perf_counter() - t_start, 1), "conventions": conventions}
-    atomic_write_text(outdir / "summary.json", json.dumps(summary, indent=1))
+    runs.write_json(outdir, runs.SUMMARY, summary)
     summary["state"] = state
     return summary
 
@@ -519,8 +482,8 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     ``overrides``: traced values to evaluate with instead of the run's, for every member (``{"hparams": {...},
     "loop": {...}}`` or ``["hparams.gate_on=0", ...]``), e.g. the same parameters without the critic gate; checked
     as a run's ``--set`` is."""
-    p = pathlib.Path(run_dir)
-    config = json.loads((p / "config.json").read_text())
+    p = runs.require_run(run_dir)
+    config = runs.read_config(p)
     over = dict(config["overrides"])
     if rollouts is not None:
         over = {**over, "run": {**over.get("run", {}), "eval_rollouts": int(rollouts)}}
@@ -540,7 +503,7 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     keys = _member_keys(res.run.seed, rows)
     offline = _empty_offline(res.train, len(rows))
     like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp, offline)}
-    restored = CheckpointManager(p / "checkpoints", keep=None).restore(step, like=like)
+    restored = CheckpointManager(p / runs.CHECKPOINTS, keep=None).restore(step, like=like)
     members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
                                trainer=tr)
     return {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,

@@ -29,7 +29,7 @@ Actions:
 - ``"pose"`` (8-D): the paper's raw action [x, y, z, qw, qx, qy, qz, g], passed to ``Workspace.step`` (which
   clips to the workspace box and handles bad quaternions as documented there).
 
-Observation (float32 [80]): proprio [16] (``Workspace.proprio``), scene state z [53] (``findjax.sim.layout``),
+Observation (float32 [80]): proprio [16] (``Workspace.proprio``), scene state z [53] (``findjax.sim.scene``),
 task object minus gripper site [3], the task as a one-hot [8] (constant in a single-task env).
 """
 from __future__ import annotations
@@ -45,7 +45,7 @@ from brax.envs.base import Env, State
 
 from findjax.agent import feasibility as F
 from findjax.agent import judge as J
-from findjax.sim import layout as L
+from findjax.sim import scene as L
 from findjax.sim import layouts as LO
 from findjax.sim.workspace import DOWN_QUAT, SimConfig, Workspace, WorkspaceState
 from findjax.tasks import NAMES, NUM_TASKS, task_id

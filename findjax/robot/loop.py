@@ -1,6 +1,6 @@
-"""``findjax robot``: FIND's loop on a robot (real, or :class:`~findjax.adapters.sim_robot.SimRobot`).
+"""``findjax robot``: FIND's loop on a robot (real, or :class:`~findjax.robot.sim_robot.SimRobot`).
 
-Per episode (the collector thread of :mod:`findjax.train.async_loop`, through :class:`RobotEnvSide`):
+Per episode (the collector thread of :mod:`findjax.robot.learner`, through :class:`RobotEnvSide`):
 
 1. the person's pending commands are handled (interventions, pause, quit; see :class:`InterventionChannel`);
 2. the exterior camera's image is the *pre* image; the VLM agent selects the feasible tasks from it
@@ -32,7 +32,6 @@ Ctrl-C: both threads stop, the robot is stopped, the dataset and logs are closed
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -51,7 +50,7 @@ import numpy as np
 from findjax.adapters.openpi import PolicyProtocolError, PolicyServerError, PolicyServerLost
 from findjax.adapters.robot import SafeRobot, SafetyLimits
 from findjax.agent import curriculum as C
-from findjax.agent.stats import CATEGORIES
+from findjax.tasks import ROBOT_CATEGORIES
 from findjax.io.atomic import atomic_write
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig, droid_joint_velocity_space, ee_pose_space
@@ -59,7 +58,6 @@ from findjax.tasks import NUM_TASKS, TASKS
 
 log = logging.getLogger(__name__)
 
-ROBOT_CATEGORIES = CATEGORIES[:3]  # the paper's three; "unstable physics" has no robot counterpart
 OBS_MODES = ("proprio", "image")
 
 
@@ -270,7 +268,7 @@ class RobotEnvSide:
     def __init__(self, robot, agent, client, learner_cfg: LearnerConfig, hparams, out: str | os.PathLike, *,
                  config: RobotLoopConfig = RobotLoopConfig(), channel: InterventionChannel | None = None,
                  limits: SafetyLimits | None = None, curriculum: C.CurriculumState | None = None):
-        from findjax.adapters.sim_robot import SimRobot
+        from findjax.robot.sim_robot import SimRobot
         from findjax.io.lerobot import DatasetWriter
         from findjax.policy.residual import make_residual_policy
         from findjax.rl.redq import make_learner
@@ -580,7 +578,7 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
     """Run ``episodes`` episodes through the async collector/learner loop; returns a summary (also written to
     ``out/summary.json``). Ctrl-C stops safely and returns ``interrupted: true``."""
     from findjax.rl.config import default_hparams
-    from findjax.train.async_loop import AsyncConfig, AsyncLoop, LearnerSide
+    from findjax.robot.learner import AsyncConfig, AsyncLoop, LearnerSide
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -613,100 +611,3 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
     if error is not None:
         raise error
     return summary
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# command line
-# ---------------------------------------------------------------------------------------------------------------
-def _opencv_camera(index: str):
-    import cv2
-
-    cap = cv2.VideoCapture(int(index) if index.isdigit() else index)
-    if not cap.isOpened():
-        raise RuntimeError(f"camera {index!r} could not be opened")
-
-    def read():
-        ok, bgr = cap.read()
-        if not ok:
-            raise RuntimeError(f"camera {index!r} gave no frame")
-        return bgr[..., ::-1].copy()
-
-    return read
-
-
-def _cmd_robot(args) -> int:
-    from findjax.adapters.openpi import OpenPIClient
-    from findjax.adapters.vlm import VLMAgent, VLMConfig
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.sim:
-        from findjax.adapters.sim_robot import SimRobot
-
-        robot = SimRobot(convention=args.convention, seed=args.seed, image_size=(args.image_size, args.image_size))
-    elif args.franky_ip:
-        from findjax.adapters.robot import FrankyRobot
-
-        cams = dict(c.split("=", 1) for c in args.camera)
-        if set(cams) != {"exterior", "wrist"}:
-            raise SystemExit("--camera exterior=DEV --camera wrist=DEV are both needed with --franky-ip")
-        robot = FrankyRobot(args.franky_ip, {k: _opencv_camera(v) for k, v in cams.items()},
-                            convention=args.convention)
-    else:
-        raise SystemExit("findjax robot: pass --sim (SimRobot) or --franky-ip with --camera options")
-    key_map = None
-    if args.convention == "ee_pose":
-        from findjax.adapters.openpi import DROID_KEY_MAP
-
-        key_map = dict(DROID_KEY_MAP, **{"observation/cartesian_position": "ee_pose"})
-    client = OpenPIClient(args.policy_url, port=None, api_key=os.environ.get(args.policy_api_key_env) or None,
-                          action_convention=args.convention, open_loop_horizon=args.open_loop_horizon,
-                          **({"key_map": key_map} if key_map else {}))
-    agent = VLMAgent(VLMConfig(model=args.vlm_model, base_url=args.vlm_base_url, api_key_env=args.vlm_api_key_env,
-                               timeout_s=args.vlm_timeout))
-    channel = InterventionChannel()
-    if args.commands:
-        channel.watch_file(args.commands)
-    if not args.no_stdin:
-        channel.start_stdin()
-    print(COMMAND_HELP, flush=True)
-    cfg = RobotLoopConfig(max_steps=args.max_steps, obs_mode=args.obs_mode, seed=args.seed,
-                          auto_recover=args.auto_recover, record_images=not args.no_images)
-    from findjax.train.async_loop import AsyncConfig
-
-    summary = run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel, seed=args.seed,
-                        async_config=AsyncConfig(max_ahead=args.max_ahead), min_replay=args.min_replay)
-    summary.pop("records", None)
-    print(json.dumps(_jsonable(summary), indent=1))
-    return 130 if summary.get("interrupted") else 0
-
-
-def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``robot`` subcommand to a ``findjax`` subparsers object."""
-    p = subparsers.add_parser("robot", help="FIND on a robot: pi0.5 + VLM agent + residual learner (async)",
-                              description=__doc__.splitlines()[0])
-    p.add_argument("--policy-url", default="ws://127.0.0.1:8000", help="openpi policy server (ws://host:port)")
-    p.add_argument("--policy-api-key-env", default="OPENPI_API_KEY", help="env var with the server's key, if any")
-    p.add_argument("--vlm-base-url", default=None, help="OpenAI-compatible endpoint (default: the SDK's)")
-    p.add_argument("--vlm-model", required=True)
-    p.add_argument("--vlm-api-key-env", default="OPENAI_API_KEY")
-    p.add_argument("--vlm-timeout", type=float, default=30.0)
-    p.add_argument("--sim", action="store_true", help="run on a SimRobot (one simulated workspace)")
-    p.add_argument("--franky-ip", default=None, help="a Franka through franky-control (untested example)")
-    p.add_argument("--camera", action="append", default=[], help="NAME=DEVICE for --franky-ip (exterior, wrist)")
-    p.add_argument("--convention", choices=("joint_velocity", "ee_pose"), default="joint_velocity",
-                   help="action convention of the policy server (DROID pi0.5: joint_velocity)")
-    p.add_argument("--open-loop-horizon", type=int, default=8)
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--obs-mode", choices=OBS_MODES, default="image")
-    p.add_argument("--image-size", type=int, default=224, help="--sim: camera size")
-    p.add_argument("--no-images", action="store_true", help="leave camera views out of the dataset")
-    p.add_argument("--max-ahead", type=int, default=2000)
-    p.add_argument("--min-replay", type=int, default=None)
-    p.add_argument("--auto-recover", action="store_true", help="--sim: re-lay out the scene when nothing is feasible")
-    p.add_argument("--commands", default=None, help="also read commands appended to this file")
-    p.add_argument("--no-stdin", action="store_true", help="do not read commands from stdin")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/robot")
-    p.set_defaults(fn=_cmd_robot)
-    return p

@@ -15,23 +15,16 @@ Definitions:
   episode minus ``start_time`` of its first, or, without timestamps, steps x ``seconds_per_step``).
 - robot time: the seconds summed over workspaces (the paper's one robot ran 6 h).
 
-``python -m findjax.agent.stats RUN.npz`` prints the table for a run saved with these field names as arrays.
+``python -m findjax.analysis.table1 RUN.npz`` prints the table for a run saved with these field names as arrays.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import sys
-from typing import Sequence
 
 import numpy as np
 
-CATEGORIES = (
-    "object dropped in unfavourable pose",
-    "difficult-to-separate objects",
-    "object outside reachable workspace",
-    "unstable physics (simulation only)",
-)
+from findjax.tasks import CATEGORIES
+
 
 # The paper's Table 1 (6 h autonomous run). Unstable physics has no real-robot counterpart.
 PAPER_TABLE1 = {
@@ -217,34 +210,13 @@ def stats_from_npz(path: str, seconds_per_step: float | None = None) -> Autonomy
 
 def stats_from_run(run_dir: str, member: int = 0) -> AutonomyStats:
     """Table-1 statistics of one member of a ``findjax train`` run folder (its ``episodes/`` records)."""
-    import json
-    import pathlib
+    from findjax.io import runs
 
-    from findjax.train.run import load_episodes
-
-    ep = load_episodes(run_dir)
+    ep = runs.load_episodes(run_dir)
     sel = ep["member"] == member
     if not sel.any():
         raise ValueError(f"{run_dir}: no episodes of member {member}")
-    ctrl_dt = json.loads((pathlib.Path(run_dir) / "config.json").read_text())["train"]["sim"]["ctrl_dt"]
+    ctrl_dt = runs.read_config(run_dir)["train"]["sim"]["ctrl_dt"]
     e = {k: v[sel] for k, v in ep.items()}
     return autonomy_stats(e["intervention"].astype(bool), e["category"], workspace=e["workspace"],
                           episode_index=e["step"], steps=e["steps"], seconds_per_step=ctrl_dt)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="findjax stats", description=__doc__.splitlines()[0])
-    ap.add_argument("run", help=f"a `findjax train` run folder, or an .npz with per-episode arrays: {', '.join(FIELDS)}")
-    ap.add_argument("--member", type=int, default=0, help="run folder: which member (variant x seed)")
-    ap.add_argument("--seconds-per-step", type=float, default=None, help="control period, for time without timestamps")
-    ap.add_argument("--no-paper", action="store_true", help="leave out the paper's column")
-    a = ap.parse_args(argv)
-    import os
-
-    st = stats_from_run(a.run, a.member) if os.path.isdir(a.run) else stats_from_npz(a.run, a.seconds_per_step)
-    print(format_table(st, paper=not a.no_paper))
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

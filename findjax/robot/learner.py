@@ -1,7 +1,7 @@
 """FIND's asynchronous mode: a collector thread and a learner thread, as the paper runs it on the robot.
 
     learner = LearnerSide(learner_cfg, hparams, capacity=..., min_replay=...)
-    env = SimEnvSide(learner_cfg, hparams)            # or findjax.adapters.robot_loop.RobotEnvSide(...)
+    env = SimEnvSide(learner_cfg, hparams)            # or findjax.robot.loop.RobotEnvSide(...)
     summary = AsyncLoop(env, learner, AsyncConfig(max_ahead=2000)).run(episodes=20)
 
 Threads and queues:
@@ -29,7 +29,7 @@ Threads and queues:
 The environment side decides what an "episode" is and what a transition holds: :class:`SimEnvSide` (here) drives
 one or a few MJX workspaces through the reset-free loop of ``findjax.agent.loop`` (the default imperfect base
 policy, the gated residual policy, the exact oracle judge and the curriculum, all inside one jitted chunk);
-``findjax.adapters.robot_loop.RobotEnvSide`` drives a :class:`~findjax.adapters.robot.Robot` with the pi0.5 client
+``findjax.robot.loop.RobotEnvSide`` drives a :class:`~findjax.adapters.robot.Robot` with the pi0.5 client
 and the VLM agent.
 """
 from __future__ import annotations

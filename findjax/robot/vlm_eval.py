@@ -96,7 +96,7 @@ def load_manifest(folder: str | os.PathLike) -> dict:
 def qpos_from_state(z: np.ndarray, proprio: np.ndarray, nq: int = 31) -> np.ndarray:
     """Full qpos [nq] from a scene-state vector z and ``Workspace.proprio`` (arm joints, gripper opening): enough
     to draw the scene (qpos order: arm 7, fingers 2, drawer, cube a, cube b, mug)."""
-    from findjax.sim import layout as L
+    from findjax.sim import scene as L
 
     z, p = np.asarray(z, np.float64), np.asarray(proprio, np.float64)
     q = np.zeros(nq)
@@ -119,7 +119,7 @@ def programs(ws):
     velocities and site positions."""
     import jax
 
-    from findjax.adapters.sim_robot import _Data, _State
+    from findjax.robot.sim_robot import _Data, _State
     from findjax.sim.layouts import sample_layout
 
     key = id(ws)
@@ -304,51 +304,3 @@ def format_table(res: dict) -> str:
         a, t = cell(j["accuracy"], j["latency"])
         rows.append(f"| success judgement | {a} | {t} | {j['n']} |")
     return "\n".join(rows)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# command line
-# ---------------------------------------------------------------------------------------------------------------
-def _cmd_eval(args) -> int:
-    from findjax.adapters.vlm import VLMAgent, VLMConfig
-
-    agent = VLMAgent(VLMConfig(model=args.vlm_model, base_url=args.vlm_base_url, api_key_env=args.vlm_api_key_env,
-                               timeout_s=args.timeout, max_retries=args.max_retries))
-    res = evaluate(agent, args.set, limit=args.limit, what=args.what)
-    res["model"] = args.vlm_model
-    print(format_table(res))
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(res, indent=1), encoding="utf-8")
-    return 0
-
-
-def _cmd_dataset(args) -> int:
-    man = make_labelled_set(args.out, scenes=args.scenes, pairs_per_task=args.pairs_per_task, seed=args.seed,
-                            size=(args.size, args.size), overwrite=args.overwrite)
-    pos = sum(p["success"] for p in man["pairs"])
-    print(f"{args.out}: {len(man['scenes'])} scenes, {len(man['pairs'])} pairs ({pos} successes)")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``vlm-eval`` and ``vlm-dataset`` to a ``findjax`` subparsers object."""
-    e = subparsers.add_parser("vlm-eval", help="score a VLM endpoint on a labelled set (the paper's Table 2)")
-    e.add_argument("--set", required=True, help="folder with manifest.json (see `findjax vlm-dataset`)")
-    e.add_argument("--vlm-model", required=True)
-    e.add_argument("--vlm-base-url", default=None)
-    e.add_argument("--vlm-api-key-env", default="OPENAI_API_KEY")
-    e.add_argument("--timeout", type=float, default=30.0)
-    e.add_argument("--max-retries", type=int, default=2)
-    e.add_argument("--what", choices=("both", "selection", "judge"), default="both")
-    e.add_argument("--limit", type=int, default=None, help="first N items of each kind")
-    e.add_argument("--out", default=None, help="write the full results (per item) as JSON")
-    e.set_defaults(fn=_cmd_eval)
-    d = subparsers.add_parser("vlm-dataset", help="render a labelled VLM set from simulation (oracle labels)")
-    d.add_argument("--out", default="runs/vlm_set")
-    d.add_argument("--scenes", type=int, default=64)
-    d.add_argument("--pairs-per-task", type=int, default=8)
-    d.add_argument("--size", type=int, default=224)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--overwrite", action="store_true")
-    d.set_defaults(fn=_cmd_dataset)

@@ -1,6 +1,6 @@
-"""Reading run folders and drawing the paper's figures from them (host side; matplotlib imported lazily).
+"""The paper's figures from a run folder (host side; matplotlib imported lazily).
 
-    run = load_run("runs/study")                  # config, per-member metrics and evals as numpy arrays
+    run = findjax.io.runs.load_run("runs/study")  # config, per-member metrics and evals as numpy arrays
     curves = learning_curves(run)                 # {variant: {"online_steps", "eval_mean", "eval_std", ...}}
     figure_paths = plot_run(run, "runs/study/figures")
 
@@ -13,53 +13,13 @@ Figures (PNG), after the paper's Fig. 2:
 """
 from __future__ import annotations
 
-import json
-import math
 import pathlib
 import warnings
-from typing import Any
 
 import numpy as np
 
+from findjax.analysis.intervals import ci95
 from findjax.tasks import NAMES
-
-
-def _read_jsonl(path: pathlib.Path) -> list[dict]:
-    from findjax.io.metrics import read_records
-
-    return read_records(path) if path.exists() else []
-
-
-def load_run(path: str | pathlib.Path) -> dict[str, Any]:
-    """``{"path", "config", "members", "metrics": [per member: {field: array over chunks}],
-    "evals": [per member: {field: array over evaluations}]}``. Fields are the flattened record keys
-    (``success/stack``, ``curriculum_p/open_drawer``, ...)."""
-    p = pathlib.Path(path)
-    cfg_path = p / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{p}: not a run folder (no config.json)")
-    config = json.loads(cfg_path.read_text())
-    members = config["members"]
-
-    def split(records):
-        per = [[] for _ in members]
-        for r in records:
-            per[int(r["member"])].append(r)
-        out = []
-        for rs in per:
-            keys = sorted({k for r in rs for k in r})
-            cols = {}
-            for k in keys:
-                vals = [r.get(k) for r in rs]
-                if all(isinstance(v, (int, float)) or v is None for v in vals):
-                    cols[k] = np.array([np.nan if v is None else float(v) for v in vals])
-                else:
-                    cols[k] = np.array(vals, dtype=object)
-            out.append(cols)
-        return out
-
-    return {"path": str(p), "config": config, "members": members,
-            "metrics": split(_read_jsonl(p / "metrics.jsonl")), "evals": split(_read_jsonl(p / "evals.jsonl"))}
 
 
 def learning_curves(run: dict) -> dict[str, dict[str, np.ndarray]]:
@@ -73,29 +33,19 @@ def learning_curves(run: dict) -> dict[str, dict[str, np.ndarray]]:
         ro = np.stack([run["metrics"][i]["rolling_success"] if "rolling_success" in run["metrics"][i]
                        else np.full(len(run["metrics"][i]["chunk"]), np.nan) for i in idx])
         n = len(idx)
-        t95 = _t95(n - 1) if n > 1 else math.nan
         with warnings.catch_warnings():  # a chunk before any judged episode has no rolling value: it stays NaN
             warnings.simplefilter("ignore", RuntimeWarning)
             ro_mean, ro_std = np.nanmean(ro, 0), np.nanstd(ro, 0)
         out[v] = {
             "online_steps": run["evals"][idx[0]]["online_steps"], "eval_mean": ev.mean(0),
             "eval_std": ev.std(0, ddof=1) if n > 1 else np.zeros(ev.shape[1]),
-            "eval_ci95": t95 * ev.std(0, ddof=1) / math.sqrt(n) if n > 1 else np.full(ev.shape[1], np.nan),
+            "eval_ci95": ci95(ev, axis=0),
             "metric_steps": run["metrics"][idx[0]]["online_steps"],
             "rolling_mean": ro_mean if np.isfinite(ro).any() else ro[0],
             "rolling_std": ro_std if np.isfinite(ro).any() else ro[0],
             "seeds": n, "final_eval_per_seed": ev[:, -1],
         }
     return out
-
-
-def _t95(df: int) -> float:
-    """Two-sided 95 % Student-t quantile (table; df >= 30 uses the normal 1.96)."""
-    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
-             10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060}
-    if df >= 30:
-        return 1.96
-    return table.get(df) or table[max(k for k in table if k <= df)]
 
 
 def per_task(run: dict, member: int = 0) -> dict[str, np.ndarray]:

@@ -215,7 +215,7 @@ class SimRobot:
         self.reset(seed=seed)
 
     def scene_state(self) -> np.ndarray:
-        """The scene-state vector z (``findjax.sim.layout``) of the current state, as training computes it."""
+        """The scene-state vector z (``findjax.sim.scene``) of the current state, as training computes it."""
         if self._z_fn is None:
             import jax
 
