@@ -106,7 +106,8 @@ def _cmd_rollout(args) -> int:
 def _cmd_demos(args) -> int:
     import jax
 
-    from findjax.policy.demos import record_demos, save_demos, summarize
+    from findjax.io.demos import save_demos
+    from findjax.policy.record import record_demos, summarize
     from findjax.sim.workspace import Workspace
     from findjax.tasks import task_id
 

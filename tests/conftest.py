@@ -95,15 +95,15 @@ def expert_rollouts(sim):
     compile 24.6 -> 44.3 s, run 42.5 -> 11.3 s)."""
     import warnings
 
-    from findjax.policy import demos as D
+    from findjax.policy import record as REC
 
-    traces0 = D._TRACES["record"]
+    traces0 = REC._TRACES["record"]
     with warnings.catch_warnings():  # one round only: a task whose start went unstable is left short (warned)
         warnings.simplefilter("ignore", RuntimeWarning)
-        eps, stats = D.record_demos(sim.ws, jax.random.PRNGKey(0), EXPERT_EPISODES, num_workspaces=8 * EXPERT_EPISODES,
+        eps, stats = REC.record_demos(sim.ws, jax.random.PRNGKey(0), EXPERT_EPISODES, num_workspaces=8 * EXPERT_EPISODES,
                                     keep_failed=True, return_stats=True, max_rounds=1,
                                     compiler_options={"xla_backend_optimization_level": 2})
-    return eps, stats, D._TRACES["record"] - traces0
+    return eps, stats, REC._TRACES["record"] - traces0
 
 
 @pytest.fixture(scope="session")

@@ -13,7 +13,10 @@ import jax.numpy as jnp
 from findjax import cli
 from findjax.tasks import TIME_LIMIT
 from findjax.io import lerobot as LR
-from findjax.policy import demos as D
+from findjax.policy import record as REC
+from findjax.io import demos as DS
+from findjax.policy import relabel as REL
+from findjax import tasks as TK
 from findjax.policy.base import Imperfection
 from findjax.rl import encoders as E
 from findjax.rl import replay as R
@@ -24,7 +27,7 @@ from findjax.tasks import INSTRUCTIONS, NUM_TASKS
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-HORIZON = D.DEFAULT_HORIZON  # the recording's length (conftest.py's expert_rollouts: the longest time limit)
+HORIZON = REC.DEFAULT_HORIZON  # the recording's length (conftest.py's expert_rollouts: the longest time limit)
 N_WS = 8  # episodes per relabelling chunk of the perfect expert's tests (the demonstrations: one per task)
 
 
@@ -44,7 +47,7 @@ def episodes(expert_recording):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, episodes):
     root = tmp_path_factory.mktemp("demos") / "ds"
-    D.save_demos(root, episodes)
+    DS.save_demos(root, episodes)
     return root
 
 
@@ -54,10 +57,10 @@ def test_recorded_episodes(recorded):
 
     eps, stats, traces = recorded
     assert traces <= 1  # one program for every task mix (0 if an earlier test built it)
-    got = [D.task_id(e["task"]) for e in eps]
+    got = [TK.task_id(e["task"]) for e in eps]
     assert got == sorted(got)  # task-major
     for t in range(NUM_TASKS):  # only an unstable / infeasible start may leave a task short
-        st = stats[D.NAMES[t]]
+        st = stats[TK.NAMES[t]]
         assert got.count(t) == st["kept"] == st["attempts"] == E - st["unstable"] - st["infeasible"], (t, st)
     assert len(eps) >= NUM_TASKS * E - 2
     for t, e in zip(got, eps):
@@ -75,7 +78,7 @@ def test_recorded_episodes(recorded):
         np.testing.assert_allclose(e["observation.proprio"][1:, 15], e["action"][:-1, 7], atol=1e-6)
     for t in range(NUM_TASKS):
         wins = sum(int(e["next.reward"][-1]) for tt, e in zip(got, eps) if tt == t)
-        assert stats[D.NAMES[t]]["successes"] == wins
+        assert stats[TK.NAMES[t]]["successes"] == wins
     # the scripted expert solves the drawer tasks reliably (99.8-99.9 % on 4096 layouts), and stops (done) well
     # before the time limit: the first episode of each
     for t in (4, 5):
@@ -98,8 +101,8 @@ def test_scripted_expert_solves_every_task(recorded, task):
     from conftest import EXPERT_EPISODES as E
 
     eps, stats, _ = recorded
-    assert stats[D.NAMES[task]]["infeasible"] == 0  # every start was a start of its task
-    wins = {t: stats[D.NAMES[t]]["successes"] for t in range(NUM_TASKS)}
+    assert stats[TK.NAMES[task]]["infeasible"] == 0  # every start was a start of its task
+    wins = {t: stats[TK.NAMES[t]]["successes"] for t in range(NUM_TASKS)}
     assert wins[task] >= E - 1, wins
     assert NUM_TASKS * E - sum(wins.values()) <= 2, wins
 
@@ -111,7 +114,7 @@ def _fake_recording(task, length, success_last, feasible=None, unstable=None, T=
     for i, (ln, s) in enumerate(zip(length, success_last)):
         succ[i, ln - 1] = s
         succ[i, ln:] = not s  # what happens after the cut must not matter
-    return D.Recording(z=z, proprio=np.ones((n, T, 16), np.float32), action=np.full((n, T, 8), 0.5, np.float32),
+    return REC.Recording(z=z, proprio=np.ones((n, T, 16), np.float32), action=np.full((n, T, 8), 0.5, np.float32),
                        success=succ, length=np.asarray(length, np.int32),
                        feasible=np.ones(n, bool) if feasible is None else np.asarray(feasible),
                        unstable=np.zeros(n, bool) if unstable is None else np.asarray(unstable),
@@ -121,13 +124,13 @@ def _fake_recording(task, length, success_last, feasible=None, unstable=None, T=
 def test_episodes_from_recording_cuts_and_filters():
     rec = _fake_recording([0, 1, 2, 3], [3, 5, 2, 4], [True, False, True, True], feasible=[1, 1, 0, 1],
                           unstable=[0, 0, 0, 1])
-    kept = D.episodes_from_recording(rec)  # default: successes only; infeasible / unstable always dropped
+    kept = REC.episodes_from_recording(rec)  # default: successes only; infeasible / unstable always dropped
     assert [e["task"] for e in kept] == [INSTRUCTIONS[0]]
     e = kept[0]
     np.testing.assert_array_equal(e["observation.state"], rec.z[0, :3])
     np.testing.assert_array_equal(e["next.reward"], [0, 0, 1])
     np.testing.assert_array_equal(e["next.done"], [False, False, True])
-    both = D.episodes_from_recording(rec, keep_failed=True)
+    both = REC.episodes_from_recording(rec, keep_failed=True)
     assert [e["task"] for e in both] == [INSTRUCTIONS[0], INSTRUCTIONS[1]]
     assert len(both[1]["action"]) == 5 and both[1]["next.reward"].sum() == 0
 
@@ -135,9 +138,9 @@ def test_episodes_from_recording_cuts_and_filters():
 def test_allocate_slots():
     # remaining 4 and 2 episodes, success rates 0.5 and 1.0 -> weights 8 : 2 over 10 workspaces
     rem, rate = np.array([4.0, 2, 0, 0, 0, 0, 0, 0]), np.array([0.5, 1, 1, 1, 1, 1, 1, 1])
-    np.testing.assert_array_equal(D._allocate(rem, rate, 10), [8, 2, 0, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(REC._allocate(rem, rate, 10), [8, 2, 0, 0, 0, 0, 0, 0])
     # every needy task gets at least one workspace
-    s = D._allocate(np.array([100.0, 1, 1, 0, 0, 0, 0, 0]), np.ones(8), 8)
+    s = REC._allocate(np.array([100.0, 1, 1, 0, 0, 0, 0, 0]), np.ones(8), 8)
     assert s.sum() == 8 and s[1] >= 1 and s[2] >= 1 and s[3:].sum() == 0
 
 
@@ -152,29 +155,29 @@ def test_record_rounds_until_counts(monkeypatch):
         ok = np.where(task == 0, k % 2 == 1, True)
         return _fake_recording(task, [3] * len(task), ok)
 
-    monkeypatch.setattr(D, "_recorder", lambda ws, policy, n, h, opts=None: fake)
-    eps, stats = D.record_demos(None, jax.random.PRNGKey(0), 2, policy=(None, None), num_workspaces=4, tasks=[0, 5],
+    monkeypatch.setattr(REC, "_recorder", lambda ws, policy, n, h, opts=None: fake)
+    eps, stats = REC.record_demos(None, jax.random.PRNGKey(0), 2, policy=(None, None), num_workspaces=4, tasks=[0, 5],
                                 return_stats=True)
-    assert [D.task_id(e["task"]) for e in eps] == [0, 0, 5, 5]
+    assert [TK.task_id(e["task"]) for e in eps] == [0, 0, 5, 5]
     assert len(calls) == 2 and all(len(c) == 4 for c in calls)
     # round 1: 2 + 2 workspaces, task 0 fails; round 2: all 4 to task 0 (rate prior 1/4), all succeed
     assert stats["cube_into_bowl"]["successes"] == 4 and stats["cube_into_bowl"]["attempts"] == 6
     assert stats["close_drawer"]["kept"] == 2
     with pytest.warns(RuntimeWarning, match="cube_into_bowl"):
         calls.clear()
-        eps = D.record_demos(None, jax.random.PRNGKey(0), 9, policy=(None, None), num_workspaces=4, tasks=[0],
+        eps = REC.record_demos(None, jax.random.PRNGKey(0), 9, policy=(None, None), num_workspaces=4, tasks=[0],
                              max_rounds=1)
     assert len(eps) == 0
 
 
 # -------------------------------------------------------------------------------------- LeRobot round trip
 def test_round_trip_identical(dataset, episodes):
-    back = D.load_demos(dataset)
+    back = DS.load_demos(dataset)
     assert len(back) == len(episodes)
     for a, b in zip(episodes, back):
-        assert set(a) == set(b) == set(D.FEATURES) | {"task"}
+        assert set(a) == set(b) == set(DS.FEATURES) | {"task"}
         assert a["task"] == b["task"]
-        for k in D.FEATURES:
+        for k in DS.FEATURES:
             assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
             np.testing.assert_array_equal(a[k], b[k])
 
@@ -190,10 +193,10 @@ def test_lerobot_v30_layout(dataset, episodes):
     tasks = [e["task"] for e in episodes]
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (len(tasks), n_frames, len(tasks))
     feats = info["features"]
-    assert list(feats) == list(D.FEATURES) + ["timestamp", "frame_index", "episode_index", "index", "task_index"]
+    assert list(feats) == list(DS.FEATURES) + ["timestamp", "frame_index", "episode_index", "index", "task_index"]
     assert feats["observation.state"] == {"dtype": "float32", "shape": [53], "names": list(L.NAMES)}
     assert feats["observation.proprio"]["dtype"] == "float32" and feats["observation.proprio"]["shape"] == [16]
-    assert feats["action"] == {"dtype": "float32", "shape": [8], "names": D.ACTION_NAMES}
+    assert feats["action"] == {"dtype": "float32", "shape": [8], "names": DS.ACTION_NAMES}
     assert feats["next.reward"] == {"dtype": "float32", "shape": [1], "names": None}
     assert feats["next.done"] == {"dtype": "bool", "shape": [1], "names": None}
     s = pq.ParquetFile(dataset / "data/chunk-000/file-000.parquet").schema_arrow
@@ -221,26 +224,26 @@ def test_bad_dataset_errors(tmp_path, dataset):
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(LR.LeRobotFormatError, match=r"missing feature 'observation.state'.*file meta/info.json, "
                                                      r"field 'features.observation.state'"):
-        D.load_demos(root)
+        DS.load_demos(root)
     root = _copy(dataset, tmp_path / "b")
     info = json.loads((root / "meta/info.json").read_text())
     info["features"]["observation.state"]["shape"] = [52]
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(LR.LeRobotFormatError, match=r"expected float32 \[53\].*field 'features.observation.state'"):
-        D.load_demos(root)
+        DS.load_demos(root)
     # the column missing from the data file although info.json lists it
     root = _copy(dataset, tmp_path / "c")
     p = root / "data/chunk-000/file-000.parquet"
     tab = pq.read_table(p)
     pq.write_table(tab.drop(["observation.state"]), p)
     with pytest.raises(LR.LeRobotFormatError, match=r"data/chunk-000/file-000.parquet.*observation.state"):
-        D.load_demos(root)
+        DS.load_demos(root)
     # truncated data file
     root = _copy(dataset, tmp_path / "d")
     p = root / "data/chunk-000/file-000.parquet"
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     with pytest.raises(LR.LeRobotFormatError, match=r"file data/chunk-000/file-000\.parquet"):
-        D.load_demos(root)
+        DS.load_demos(root)
 
 
 def test_bad_episode_errors(tmp_path, episodes):
@@ -248,20 +251,20 @@ def test_bad_episode_errors(tmp_path, episodes):
     ep["action"] = ep["action"].copy()
     ep["action"][3, 0] = np.nan
     with pytest.raises(ValueError, match=r"episode 1: non-finite values.*field 'action'"):
-        D.save_demos(tmp_path / "x", [episodes[0], ep])
+        DS.save_demos(tmp_path / "x", [episodes[0], ep])
     bad = {k: v for k, v in episodes[0].items() if k != "observation.state"}
     with pytest.raises(ValueError, match=r"missing feature 'observation.state'"):
-        D.save_demos(tmp_path / "y", [bad])
+        DS.save_demos(tmp_path / "y", [bad])
     with pytest.raises(ValueError, match=r"unknown task.*field 'task'"):
-        D.save_demos(tmp_path / "z", [dict(episodes[0], task="Juggle")])
+        DS.save_demos(tmp_path / "z", [dict(episodes[0], task="Juggle")])
     with pytest.raises(ValueError, match=r"shape \(\d+, 7\).*field 'action'"):
-        D.save_demos(tmp_path / "w", [dict(episodes[0], action=episodes[0]["action"][:, :7])])
+        DS.save_demos(tmp_path / "w", [dict(episodes[0], action=episodes[0]["action"][:, :7])])
     assert not any(tmp_path.iterdir())
 
 
 # ------------------------------------------------------------------------------------------ relabelling
 def test_relabel_with_the_same_expert_gives_the_recorded_actions(episodes):
-    base = D.relabel_base_actions(episodes, D.default_policy(), chunk_episodes=N_WS)
+    base = REL.relabel_base_actions(episodes, REC.default_policy(), chunk_episodes=N_WS)
     for e, b in zip(episodes, base):
         assert b.shape == e["action"].shape and b.dtype == np.float32
         np.testing.assert_allclose(b, e["action"], atol=1e-6, rtol=0)
@@ -278,8 +281,8 @@ def imperfect(tiny_trainer):
 
 def test_relabel_with_the_imperfect_policy_differs(episodes, imperfect):
     k = jax.random.PRNGKey(3)
-    base = D.relabel_base_actions(episodes, imperfect, k)
-    again = D.relabel_base_actions(episodes, imperfect, k)
+    base = REL.relabel_base_actions(episodes, imperfect, k)
+    again = REL.relabel_base_actions(episodes, imperfect, k)
     for e, b, b2 in zip(episodes, base, again):
         np.testing.assert_array_equal(b, b2)  # deterministic given the key
         # a per-task bias of >= 4 mm (plus jitter and noise) on every commanded position
@@ -290,7 +293,7 @@ def test_fill_offline_buffer(episodes):
     n = sum(len(e["next.done"]) for e in episodes)
     spec = R.spec_from_config(LearnerConfig())
     assert spec.obs.shape == (L.Z_SIZE,) and spec.proprio.shape == (4,)
-    st = D.relabel_and_fill(episodes, D.default_policy(), R.init(spec, n + 37), block_rows=512,
+    st = REL.relabel_and_fill(episodes, REC.default_policy(), R.init(spec, n + 37), block_rows=512,
                             chunk_episodes=N_WS)
     assert int(st.inserted) == n and int(st.size) == n and int(st.refused) == 0 and int(st.ptr) == n
     d = jax.tree.map(np.asarray, st.data)
@@ -303,7 +306,7 @@ def test_fill_offline_buffer(episodes):
     np.testing.assert_allclose(d.proprio[:n], np.asarray(E.proprio_from_z(z)), atol=0)
     np.testing.assert_array_equal(d.action[:n], act)
     np.testing.assert_allclose(d.base_action[:n], act, atol=1e-6)  # perfect expert relabels its own demos
-    np.testing.assert_array_equal(d.task[:n], np.repeat([D.task_id(e["task"]) for e in episodes],
+    np.testing.assert_array_equal(d.task[:n], np.repeat([TK.task_id(e["task"]) for e in episodes],
                                                         [len(e["action"]) for e in episodes]))
     ends = np.cumsum([len(e["action"]) for e in episodes]) - 1
     np.testing.assert_array_equal(np.flatnonzero(d.done[:n]), ends)
@@ -318,9 +321,9 @@ def test_fill_offline_buffer(episodes):
 def test_fill_features_and_recorded_proprio(episodes, imperfect):
     n = sum(len(e["next.done"]) for e in episodes)
     spec = R.transition_spec((E.STATE_FEATURE_SIZE,), 16, 8)
-    traces0 = D._TRACES["fill"]
-    st = D.relabel_and_fill(episodes, imperfect, R.init(spec, n), block_rows=1024)
-    assert D._TRACES["fill"] - traces0 == 1  # every block (the padded last one too) runs one program
+    traces0 = REL._TRACES["fill"]
+    st = REL.relabel_and_fill(episodes, imperfect, R.init(spec, n), block_rows=1024)
+    assert REL._TRACES["fill"] - traces0 == 1  # every block (the padded last one too) runs one program
     assert int(st.inserted) == n and int(st.refused) == 0
     z = np.concatenate([e["observation.state"] for e in episodes])
     np.testing.assert_allclose(np.asarray(st.data.obs), np.asarray(E.state_features(jnp.asarray(z))), atol=0)
@@ -328,7 +331,7 @@ def test_fill_features_and_recorded_proprio(episodes, imperfect):
                                   np.concatenate([e["observation.proprio"] for e in episodes]))
     assert np.abs(np.asarray(st.data.base_action) - np.asarray(st.data.action)).max() > 1e-3
     with pytest.raises(ValueError, match="obs width 7"):
-        D.relabel_and_fill(episodes, imperfect, R.init(R.transition_spec((7,), 4, 8), 10))
+        REL.relabel_and_fill(episodes, imperfect, R.init(R.transition_spec((7,), 4, 8), 10))
 
 
 def test_main_writes_the_dataset(tmp_path, monkeypatch, episodes, capsys):
@@ -337,15 +340,15 @@ def test_main_writes_the_dataset(tmp_path, monkeypatch, episodes, capsys):
 
     def fake_record(ws, key, n, **kw):
         seen.update(kw, n=n)
-        stats = {D.NAMES[t]: {"attempts": 2, "successes": 1, "kept": 1, "infeasible": 0, "unstable": 0}
+        stats = {TK.NAMES[t]: {"attempts": 2, "successes": 1, "kept": 1, "infeasible": 0, "unstable": 0}
                  for t in range(NUM_TASKS)}
         return episodes, stats
 
-    monkeypatch.setattr(D, "record_demos", fake_record)
+    monkeypatch.setattr(REC, "record_demos", fake_record)
     out = tmp_path / "demos"
     assert cli.main(["demos", "--episodes-per-task", "1", "--out", str(out), "--num-workspaces", "8"]) == 0
     assert seen["n"] == 1 and seen["num_workspaces"] == 8 and seen["keep_failed"] is False
-    back = D.load_demos(out)
+    back = DS.load_demos(out)
     assert len(back) == len(episodes)
     text = capsys.readouterr().out
     assert "open_drawer" in text and f"wrote {len(episodes)} episodes" in text

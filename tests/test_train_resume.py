@@ -77,12 +77,12 @@ def test_demonstrations_fill_the_offline_half_and_survive_resume(trainer, expert
     gone by then) without reading the dataset again."""
     import shutil
 
-    from findjax.policy import demos as D
+    from findjax.io import demos as DS
     from findjax.train import run
 
     eps = expert_recording[0]
     data = tmp_path / "expert"
-    D.save_demos(data, eps)
+    DS.save_demos(data, eps)
     over = TINY + [f"run.demos=\"{data}\"", "run.eval_rollouts=0", "run.eval_every=0", "hparams.bc_weight=1"]
     with pytest.raises(ConfigError, match="run.demos"):
         run.run("cpu", TINY + [f"run.demos=\"{tmp_path / 'nothing'}\""], out=str(tmp_path / "bad"), quiet=True,
@@ -116,7 +116,7 @@ def test_demos_per_task_records_with_the_trainers_workspace(trainer, expert_reco
     """``run.demos_per_task``: prepare_demos records n per task with the run's workspace on 8 x ceil(1.15 n)
     workspaces (one round at the expert's ~97 % success), keyed by the run's seed; the recorder itself is
     test_demos.py's (here it hands back conftest.py's recording instead of running the simulator again)."""
-    from findjax.policy import demos as D
+    from findjax.policy import record as REC
     from findjax.train import run
 
     calls = []
@@ -125,7 +125,7 @@ def test_demos_per_task_records_with_the_trainers_workspace(trainer, expert_reco
         calls.append((ws, np.asarray(key), n, kw))
         return expert_recording[0], expert_recording[1]
 
-    monkeypatch.setattr(D, "record_demos", record)
+    monkeypatch.setattr(REC, "record_demos", record)
     res = run.resolve_run("cpu", TINY + ["run.demos_per_task=3", "run.seed=4"])
     res2, buf, info = run.prepare_demos(res, trainer)
     (ws, key, n, kw), = calls

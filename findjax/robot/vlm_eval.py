@@ -11,7 +11,7 @@ A labelled set is a folder with ``manifest.json`` and PNG images::
 Any folder in that shape can be scored (real-robot images labelled by people, too). :func:`make_labelled_set`
 writes one from simulation with oracle labels: scene images of fresh layouts (``findjax.sim.layouts``, arm at home) with the
 feasible sets of ``findjax.agent.feasibility.feasibility(z)``, and pre/post pairs from scripted-expert episodes
-(``findjax.policy.demos.record_demos``, failures kept) labelled by the exact oracle judge
+(``findjax.policy.record.record_demos``, failures kept) labelled by the exact oracle judge
 ``findjax.agent.judge.judge(z_first, z_last, task)`` on the two states that are drawn. Images are the third-person
 view (what the robot loop sends to the VLM), rendered with ``findjax.sim.render``.
 
@@ -193,7 +193,7 @@ def make_labelled_set(out: str | os.PathLike, *, scenes: int = 64, pairs_per_tas
     if episodes is None and pairs_per_task:
         import warnings
 
-        from findjax.policy import demos
+        from findjax.policy import record as demos
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -47,7 +47,7 @@ from findjax.sim import rotations as rot
 # thread pool (seen at 64 and 128 workspaces on 2 cores) unless each kernel call gets one matrix (findjax/_lapack.py)
 _lapack.apply()
 
-MJCF_DIR = pathlib.Path(os.environ.get("FINDJAX_MJCF_DIR", pathlib.Path(__file__).resolve().parents[2] / "mjcf"))
+MJCF_DIR = pathlib.Path(os.environ.get("FINDJAX_MJCF_DIR", pathlib.Path(__file__).resolve().parents[1] / "mjcf"))
 SCENE_XML = MJCF_DIR / "workspace.xml"
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))

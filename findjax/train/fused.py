@@ -47,7 +47,7 @@ class TrainConfig:
     update_every: int = 1  # vectorised env steps between learner updates (each: ``learner.utd`` critic updates)
     min_online: int = 256  # online transitions before the learner starts
     online_capacity: int = 100_000
-    offline_capacity: int = 1  # >1 when demonstrations are loaded (see findjax.policy.demos)
+    offline_capacity: int = 1  # >1 when demonstrations are loaded (see findjax.policy.relabel)
     window: int = C.DEFAULT_WINDOW  # K of the curriculum
     stale_episodes: int = 5
     per_workspace_history: bool = False

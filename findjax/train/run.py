@@ -199,7 +199,9 @@ def prepare_demos(res: Resolved, tr: Trainer, quiet: bool = True) -> tuple[Resol
     the run's frozen base policy. Returns ``res`` with ``train.offline_capacity`` set (the transitions' count,
     unless the config asks for a buffer larger than 1 itself: then a ring of that size keeping the newest), the
     buffer, and a summary (written to the run folder as demos.json)."""
-    from findjax.policy import demos as D
+    from findjax.policy import record as REC
+    from findjax.io import demos as DS
+    from findjax.policy import relabel as REL
     from findjax.rl import replay as R
 
     rc, cfg = res.run, res.train
@@ -209,12 +211,12 @@ def prepare_demos(res: Resolved, tr: Trainer, quiet: bool = True) -> tuple[Resol
         path = pathlib.Path(rc.demos)
         if not (path / "meta" / "info.json").exists():
             raise ConfigError(f"run.demos: {path} is not a LeRobot v3.0 dataset (no meta/info.json)")
-        episodes, stats = D.load_demos(path), None
+        episodes, stats = DS.load_demos(path), None
         source = str(path)
     else:
         n = rc.demos_per_task
         N = 8 * max(1, math.ceil(1.15 * n))  # one round at the expert's ~97 % success, a second if needed
-        episodes, stats = D.record_demos(tr.ws, jax.random.fold_in(key, 0), n, num_workspaces=N,
+        episodes, stats = REC.record_demos(tr.ws, jax.random.fold_in(key, 0), n, num_workspaces=N,
                                          return_stats=True)
         source = f"scripted expert, {n} per task"
     if not episodes:
@@ -224,10 +226,10 @@ def prepare_demos(res: Resolved, tr: Trainer, quiet: bool = True) -> tuple[Resol
     if tr.cfg.imperfection != cfg.imperfection:
         raise ValueError("prepare_demos: the trainer was built for another base policy (train.imperfection)")
     # the trainer's base policy: its relabelling program compiles once for every run that shares the trainer
-    buf = D.relabel_and_fill(episodes, tr.base_policy, R.init(_transition_spec(cfg), capacity),
+    buf = REL.relabel_and_fill(episodes, tr.base_policy, R.init(_transition_spec(cfg), capacity),
                              jax.random.fold_in(key, 1))
     info = {"source": source, "episodes": len(episodes), "transitions": count, "capacity": capacity,
-            "per_task": D.summarize(episodes, stats), "prepare_s": round(time.perf_counter() - t0, 1)}
+            "per_task": REC.summarize(episodes, stats), "prepare_s": round(time.perf_counter() - t0, 1)}
     if not quiet:
         print(f"demonstrations: {len(episodes)} episodes, {count} transitions ({source}, "
               f"{info['prepare_s']} s)", flush=True)
