@@ -58,7 +58,8 @@ def require_run(run_dir) -> pathlib.Path:
 
 
 def jsonable(obj: Any) -> Any:
-    """``obj`` with numpy scalars and arrays as Python values and non-finite floats as ``None`` (strict JSON)."""
+    """``obj`` with numpy scalars and arrays as Python values and non-finite floats as the strings ``"NaN"``,
+    ``"Infinity"``, ``"-Infinity"`` (strict JSON; ``float()`` reads them back; the metric logs' convention)."""
     if isinstance(obj, Mapping):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -68,12 +69,12 @@ def jsonable(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+        return "NaN" if math.isnan(obj) else ("Infinity" if obj > 0 else "-Infinity")
     return obj
 
 
 def write_json(run_dir, name: str, obj: Any) -> None:
-    """Write ``name`` in the run folder atomically, as strict JSON (non-finite floats become null)."""
+    """Write ``name`` in the run folder atomically, as strict JSON (see :func:`jsonable`)."""
     atomic_write_text(_dir(run_dir) / name, json.dumps(jsonable(obj), indent=1, allow_nan=False))
 
 

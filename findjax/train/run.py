@@ -189,6 +189,11 @@ def _fold(keys, i: int):
     return jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)
 
 
+def _canon(x) -> str:
+    """A configuration value as the run folder stores it, for comparing a resumed run's with the stored one."""
+    return json.dumps(runs.jsonable(x), sort_keys=True)
+
+
 def uses_demos(rc) -> bool:
     return bool(rc.demos) or rc.demos_per_task > 0
 
@@ -294,7 +299,7 @@ def run(
     if uses_demos(res.run):
         if resume and latest is not None and cfg_path.exists():
             # the buffer comes back from the checkpoint; only its size is needed
-            old_train = json.loads(cfg_path.read_text())["train"]
+            old_train = runs.read_config(outdir)["train"]
             res = res._replace(train=dataclasses.replace(res.train, offline_capacity=old_train["offline_capacity"]))
         else:  # a new run, or one killed before its first checkpoint: (again) the same, deterministic buffer
             res, offline, demo_info = prepare_demos(res, tr, quiet)
@@ -316,9 +321,9 @@ def run(
               "loop_params": [{k: float(v[i]) for k, v in lp._asdict().items()} for i in range(S)],
               "conventions": conventions}
     if resume:
-        old = json.loads(cfg_path.read_text())
+        old = runs.read_config(outdir)
         diff = sorted(k for k in config if k != "device"
-                      and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
+                      and _canon(old.get(k)) != _canon(config[k]))
         if diff:
             raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
     outdir.mkdir(parents=True, exist_ok=True)
