@@ -62,7 +62,7 @@ def make_run(ws: Workspace, task: int, n: int, cfg: S.ExpertConfig = S.ExpertCon
 
 
 UNHANG_OPEN_WP = 11  # unhang's open waypoint: the mug has been set down
-PICK_OPEN_WP = 10  # a pick and place's first open command after the grasp (scripted._pick_and_place; 9 before 1cc4725)
+PICK_OPEN_WP = 10  # a pick and place's first open command after the grasp (scripted._pick_and_place)
 
 
 def explain(path: str, task: int | None = None) -> None:

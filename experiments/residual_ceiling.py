@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-oracle", action="store_true", help="skip the oracle rows (offset / bias cancelled)")
     p.add_argument("--imperfection", default="default", choices=("default", "jitter_dominant"),
                    help="the base policy's errors to start from: policy.base's default or "
-                        "Imperfection.jitter_dominant() (the default before the seventeenth session)")
+                        "Imperfection.jitter_dominant() (most of the offset drawn per episode)")
     p.add_argument("--bias-m", default="", help="the systematic offset per task in metres, 8 comma-separated values "
                    "(or one for all), replacing policy.base.DEFAULT_BIAS in every row")
     p.add_argument("--jitter-m", default="", help="the per-episode jitter's std per task, as --bias-m")

@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--imperfection", default="default", choices=("default", "jitter_dominant"),
                    help="the base policy's errors: the preset's (policy.base's default) or "
-                        "Imperfection.jitter_dominant() (the default before the seventeenth session)")
+                        "Imperfection.jitter_dominant() (most of the offset drawn per episode)")
     p.add_argument("--inputs", default="actor", choices=INPUTS, help="what the network sees (see make_inputs)")
     p.add_argument("--holdout-episodes", type=int, default=16, help="base-policy episodes per task, never fitted, "
                    "scored after every round (the base's own states); 0: none")

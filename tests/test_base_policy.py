@@ -216,7 +216,7 @@ def test_stack_hand_turns_by_the_smallest_yaw_across_the_45_degree_line():
         turn = (_hand_yaw(q) - down_yaw - np.degrees(grasp) + 180) % 360 - 180
         expect = (lower - held + 45) % 90 - 45
         assert abs(turn - expect) < 1e-3 and abs(turn) <= 45, (held, lower, turn)
-    # the old rule on the knocked cube: the lower cube's own grasp orientation, +19 deg (53 deg the other way)
+    # the alternative rule on the knocked cube, the lower cube's own grasp orientation, +19 deg (53 deg the other way)
     old = (_hand_yaw(S.cube_grasp_quat(_yaw_quat(-71.0))) - down_yaw + 180) % 360 - 180
     assert old == pytest.approx(19.0, abs=1e-3)
 
@@ -247,11 +247,11 @@ def test_stack_lets_go_over_the_cube_centre_frozen_at_the_last_held_step():
 
 def test_mug_put_down_spot_avoids_both_cubes_and_the_branch_tip():
     """Unhang's put-down spot keeps clear of both cubes and of the tip of the branch the mug comes down past; a
-    cube task's spot keeps clear of the other cube and the mug. (A mug task used to keep clear of the mug's own
-    place and one cube, and set the mug down on the other cube.)"""
+    cube task's spot keeps clear of the other cube and the mug (not only one cube and the mug's own place, which
+    set the mug down on the other cube)."""
     z = _z_for(7)
     spots = np.asarray(S.PLACE_SPOTS, np.float32)
-    # the mug on the tree, cube a on the spot farthest from the mug and cube b (the old rule's choice), cube b on
+    # the mug on the tree, cube a on the spot farthest from the mug and cube b (the one-cube rule's choice), cube b on
     # the spot under the tip: the mug goes to neither
     z[L.MUG_POS] = (0.593, -0.024, 0.177)
     z[L.CUBE_A_POS] = (*spots[2], 0.025)

@@ -86,8 +86,7 @@ def test_recorded_episodes(recorded):
         assert e["next.reward"][-1] == 1.0 and len(e["next.done"]) < TIME_LIMIT[t]
 
 
-# Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, eleventh session, experiments/RESULTS.md;
-# stack and unhang, 94.6 % and 90.8 % in the fifth session, were marked xfail until then): that is where the
+# Every task's expert is >= 95 % on 4096 fresh layouts per task (H200, experiments/RESULTS.md): that is where the
 # per-task bar is measured. 3 layouts per task cannot show 95 % per task; the physics is chaotic, so which of them
 # fail changes with the CPU's float code (an AMD EPYC without AVX-512 failed unhang on one of these 3 layouts, the
 # machines before it none, the same commit). What 24 episodes can show: no task broken (at least 2 of its 3) and

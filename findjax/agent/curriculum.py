@@ -38,7 +38,7 @@ import numpy as np
 from findjax.tasks import NUM_TASKS
 
 DEFAULT_WINDOW = 20
-# The paper's eps value is not stated in DESIGN.md; 0.05 keeps a solved task sampled ~1/20 as often as an unsolved one.
+# The paper does not state its eps; 0.05 keeps a solved task sampled ~1/20 as often as an unsolved one.
 DEFAULT_EPS = 0.05
 
 

@@ -1,15 +1,11 @@
 """FIND's persistent, reset-free loop over many workspaces, all inside jit.
 
 Every control step, for every workspace: the policy acts, the workspace steps. A workspace whose episode ends
-(its base policy signalled done, or the task's time limit ``TIME_LIMIT`` passed) is judged from its (pre, post)
-scene states, its outcome enters the curriculum history (workspace-index order), F(z) and the recovery checks
-read the scene it left, the arm goes home with the gripper open (``home_between_episodes``, on by default, as
-the robot loop's ``go_home`` after every rollout; ``Workspace.restart``: the objects keep their poses and
-velocities), and its next task is sampled on the scene as it is then; the objects are not touched. Without the
-homing, an episode that timed out (a quarter of the default base policy's episodes do) could hand the next
-one a closed gripper wherever it stopped, low among the objects: in the loop, the 11 % of the base policy's
-episodes that started that way succeeded about a third as often as the rest (experiments/RESULTS.md, twenty-first
-session). Scene recovery (an intervention) replaces only that workspace's layout, when:
+(the base policy signalled done, or the task's ``TIME_LIMIT`` passed) is judged from its (pre, post) scene
+states; its outcome enters the curriculum history (workspace-index order); F(z) and the recovery checks read the
+scene it left; the arm goes home with the gripper open (``home_between_episodes``, as the robot loop's
+``go_home``; the objects keep their poses); the next task is sampled on that scene. Scene recovery (an
+intervention) re-lays out only that workspace, when:
 
 - no task is feasible;
 - an object is off the table or outside the reachable area (category 2: outside the reachable workspace);
@@ -19,23 +15,12 @@ session). Scene recovery (an intervention) replaces only that workspace's layout
 - the physics went unstable (category 3).
 With no feasible task and no other cause found, the category is 1 (objects difficult to separate).
 
-State is one NamedTuple of arrays (``LoopState``); ``make_loop(...)`` closes over the static parts and returns
-pure ``init(key) -> LoopState`` and ``step(state, key, params) -> (state, EpisodeEvents)``; the caller scans it.
-``LoopParams`` holds the traced values a sweep vmaps (eps, curriculum on/off, judge and feasibility noise).
-
-Several devices (``axis_name``, see ``findjax.train.sharding``): inside ``shard_map`` each device runs the loop on
-its own block of ``num_workspaces`` consecutive workspaces (global index ``axis_index * num_workspaces + w``). Two
-things change, neither when ``axis_name`` is None (today's program, bit for bit):
-
-- the shared curriculum history is updated with the outcomes of *every* device, all-gathered in global
-  workspace-index order (``curriculum.update(..., axis_name)``), so every device samples tasks from the same
-  competence estimate (per-workspace histories stay local: no gather);
-- every random draw is per workspace: workspace g uses ``jax.random.split(step_key, W_global)[g]`` (each device
-  splits the replicated step key into all W keys, cheap, and keeps its block). The base policy, layouts and resets
-  already drew that way; the batch-wide draws (feasibility noise, task sampling, judge noise, the residual's
-  exploration noise through ``action_fn``) become per-workspace draws under ``vmap``. So a workspace's trajectory
-  depends only on the keys and its global index, not on how many devices share the batch; it is not the same
-  random stream as the ``axis_name=None`` program (whose batch-wide draws depend on the batch size).
+``make_loop(...)`` returns pure ``init(key) -> LoopState`` and ``step(state, key, params) -> (state,
+EpisodeEvents)``; the caller scans ``step``. ``LoopParams`` holds the traced values a sweep vmaps (eps,
+curriculum on/off, judge and feasibility noise). With ``axis_name`` (inside ``shard_map``, see
+``findjax.train.sharding``) each device runs its block of workspaces, the shared curriculum history is updated
+with every device's outcomes (all-gathered in global order), and every random draw is per workspace
+(``split(step_key, W_global)[g]``), so a workspace's trajectory does not depend on the device count.
 """
 from __future__ import annotations
 
@@ -122,7 +107,7 @@ def make_loop(ws: Workspace, num_workspaces: int, policy_reset: Callable, policy
     ``home_between_episodes`` (default True): after every ended episode, once it is judged and the recovery checks
     have read the scene it left, the arm and gripper go home (``Workspace.restart``, with the recovery's
     re-layout in the same pass), and the next task is drawn on the scene after that; False starts each episode
-    where the last one left the arm (the loop as it was before the twenty-first session).
+    where the last one left the arm.
     """
     W = num_workspaces
     sharded = axis_name is not None

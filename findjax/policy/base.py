@@ -14,14 +14,10 @@ some hard). Its imperfection is configuration (``Imperfection``), seeded, and of
 
 ``Imperfection.perfect()`` turns all of them off, giving the scripted expert itself.
 
-The default mix is mostly systematic (seventeenth session, experiments/RESULTS.md "Training" section 8): the
-paper's residual lifted pi0.5 by 17 points from a few hundred episodes, so most of what it got wrong was consistent
-enough to learn. The earlier default (``Imperfection.jitter_dominant()``: jitter of 6-10 mm per axis beside biases
-of 8-16 mm) put 24 of the 30 points its offsets cost in the per-episode jitter; told the exact correction at
-every step, the actor network memorised its training episodes and explained none of a new episode's jitter, and
-cancelling the task's bias alone was worth 6 points (48.8 -> 54.7 %, CPU, 32 layouts per task). Measured for the
-current default: see RESULTS.md section 8 (CPU; the >= 1000-episode GPU calibration,
-`benchmarks/gpu.sh calibrate`, has not run for it).
+The default mix is mostly systematic, so that a residual can learn it from a few hundred episodes, as the paper's
+residual did for pi0.5. ``Imperfection.jitter_dominant()`` puts most of the offset in the per-episode jitter
+(6-10 mm per axis beside biases of 8-16 mm); there only the per-task bias is learnable at this scale
+(experiments/NOTES.md, "Which of the base policy's errors a residual can learn").
 """
 from __future__ import annotations
 
@@ -34,9 +30,9 @@ from findjax.policy import scripted as S
 
 # task order: into_bowl, out_of_bowl, stack, unstack, open, close, hang, unhang
 DEFAULT_BIAS = (0.015, 0.018, 0.014, 0.010, 0.010, 0.008, 0.010, 0.006)
-DEFAULT_JITTER = (0.002, 0.0016, 0.002, 0.0016, 0.0016, 0.0012, 0.0016, 0.0016)  # a fifth of the earlier default
+DEFAULT_JITTER = (0.002, 0.0016, 0.002, 0.0016, 0.0016, 0.0012, 0.0016, 0.0016)  # a fifth of jitter_dominant's
 DEFAULT_EARLY = (0.25, 0.2, 0.35, 0.2, 0.3, 0.2, 0.3, 0.2)
-# the default until the seventeenth session (Imperfection.jitter_dominant()): 55.1 % on an H200 with an older expert
+# Imperfection.jitter_dominant(): most of the offset drawn per episode
 JITTER_DOMINANT_BIAS = (0.012, 0.010, 0.016, 0.010, 0.010, 0.008, 0.010, 0.008)
 JITTER_DOMINANT_JITTER = (0.010, 0.008, 0.010, 0.008, 0.008, 0.006, 0.008, 0.008)
 
@@ -56,7 +52,7 @@ class Imperfection(NamedTuple):
 
     @staticmethod
     def jitter_dominant() -> "Imperfection":
-        """The default before the seventeenth session: most of the offset drawn per episode (from the config:
+        """Most of the offset drawn per episode (from the config:
         ``--set train.imperfection.bias_m=[...]`` and ``jitter_m`` with ``JITTER_DOMINANT_*``)."""
         return Imperfection(bias_m=JITTER_DOMINANT_BIAS, jitter_m=JITTER_DOMINANT_JITTER)
 

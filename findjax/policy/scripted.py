@@ -32,7 +32,7 @@ K = 13  # waypoints per plan (padded)
 OPEN, CLOSED = 0.0, 1.0
 # a loosened grip before letting go of a cube (finger target 16 mm: the 5 cm cube is still held, with ~40 % of the
 # closed grip's force), a softer release than opening from the full squeeze (its own effect was not isolated: it
-# came with the stack fixes in experiments/RESULTS.md)
+# came with the stack fixes in experiments/NOTES.md)
 RELAX = 0.6
 
 BOWL_MAX_X = 0.04  # a cube's centre at most this far off the bowl's centre along x (the rim at 75 mm)
@@ -86,20 +86,20 @@ class ExpertConfig(NamedTuple):
     # hang grasp has one yaw (the mug's handle must end towards +y), so the hand may have to turn by up to 180 deg,
     # and in the loop it turned at 1-5.5 deg per control step (the joint step limit and the servos' lag). A hand
     # still turning as it came down put a pad on the rim and pushed the mug over: in the loop, after a cube task
-    # had left the hand at a cube's yaw, hangs succeeded 70-94 % of the time (experiments/RESULTS.md)
+    # had left the hand at a cube's yaw, hangs succeeded 70-94 % of the time (experiments/NOTES.md)
     hang_turn_steps: int = 30
     # the last waypoint is left only after every object has been at rest this many consecutive steps (``follow``)
     final_steps: int = 5
     # a waypoint marked ``still`` counts as reached only while the gripper site moved less than this in the last
     # control step (1 mm per 20 ms step, 5 cm/s). Reached at speed, a waypoint hands the next segment the arm's
     # momentum: in the loop the unhang's approach and grasp were passed at 6-9 mm per step, and the open fingers
-    # ran into the hanging mug or closed 1 cm off its centre (experiments/RESULTS.md)
+    # ran into the hanging mug or closed 1 cm off its centre (experiments/NOTES.md)
     still_speed: float = 0.001
     # a waypoint marked ``slow`` is commanded at most this far from the gripper site per control step (0.25 m/s;
     # the arm's own limit is ``SimConfig.max_ee_step``, 15 mm). The first lift after a grasp is slow, to
     # ``extract_dz`` straight above the cube's start position: lifted at full speed the hand drifted ~1 cm sideways
     # (towards the robot) in the first few steps, and a cube taken from the bowl caught on its rim (the wall's
-    # top is 32 mm up) and turned in the grasp (experiments/RESULTS.md)
+    # top is 32 mm up) and turned in the grasp (experiments/NOTES.md)
     slow_speed: float = 0.005
     extract_dz: float = 0.045
 
@@ -124,7 +124,7 @@ class ExpertState(NamedTuple):
     # [2] the chosen cube's centre (x, y) at the last step the hand held it (a closed or loosened grip), written by
     # ``follow``: a stack lets go and retreats over this frozen point. Centred on the cube as it is *now*, a finger
     # that pushed the cube while opening moved the target with it, and the hand walked 2.5-9 cm sideways and
-    # dragged the upper cube off (experiments/RESULTS.md)
+    # dragged the upper cube off (experiments/NOTES.md)
     grip_xy: jax.Array
     # the hand's yaw for grasping the chosen cube, from the cube's yaw at the episode's start (modulo 90 deg, turned
     # by 90 deg where ``grasp_turn``): a stack turns the hand from it (``stack_place_quat``)
@@ -182,7 +182,7 @@ def grasp_turn(z, obj):
     """Whether the chosen cube is grasped by its other pair of faces (the hand turned 90 deg from its yaw modulo 90
     deg): where a finger pad coming down beside it would land within ``GRASP_CLEAR`` of the other cube or the
     mug and the other pair has more room. Fixed at the episode's start (``ExpertState.grasp_turn``). In the loop
-    the open fingers knocked a mug standing 6-7 cm beside the cube over (experiments/RESULTS.md); fresh layouts
+    the open fingers knocked a mug standing 6-7 cm beside the cube over (experiments/NOTES.md); fresh layouts
     keep objects 8.5-10 cm apart."""
     pos, quat, other = _cube(z, obj)
     mug = z[L.MUG_POS]
@@ -419,7 +419,7 @@ def _plan_hang(cfg, z, st):
         _wp(grasp, q_grasp, OPEN),
         _wp(grasp, q_grasp, CLOSED),
         # straight up before turning to the hang orientation: turned low, the handle swept a cube standing
-        # beside the mug off the table (experiments/RESULTS.md)
+        # beside the mug off the table (experiments/NOTES.md)
         _wp(grasp.at[2].set(HANG_TURN_Z), q_grasp, CLOSED),
         _wp(grasp.at[2].set(0.3), q_hang, CLOSED),
         _wp(sv(l_high), q_hang, CLOSED),
@@ -436,7 +436,7 @@ def _plan_hang(cfg, z, st):
     # fingers' closing direction on the way down, a pad came down on the rim and pushed the mug over (the plan,
     # following the mug, then chased it) or sat on its top. Moved 5 mm at a time the path stays straight. In the
     # loop on CPU, hangs that left the mug neither upright nor hanging: 10 in 560 before, 6 in 293 with this alone
-    # (most of them hands still turning), 0 in 293 with ``hang_turn_steps`` too (experiments/RESULTS.md)
+    # (most of them hands still turning), 0 in 293 with ``hang_turn_steps`` too (experiments/NOTES.md)
     return _pad(wps, hold, tol, slow=(2,))
 
 
@@ -499,7 +499,7 @@ def _plan_unhang(cfg, z, st):
     # from the approach to the grasp (11 cm along the mug's axis) is ``slow``: commanded in one step, the path
     # curved ~1 cm along the fingers even from rest, a pad hit the mug's top and swung it round the branch (in
     # the loop on CPU, unhangs succeeded 82-85 % of the time in three runs before, 93-99 % in four after;
-    # experiments/RESULTS.md)
+    # experiments/NOTES.md)
     return _pad(wps, hold, tol, still=(1, 2), slow=(2,))
 
 
@@ -526,11 +526,7 @@ def choose_object(task, z):
 def choose_place(task, z, obj):
     """The free table spot for a put-down, farthest from what is in the way: for a cube task, the other cube and
     the mug; for a mug task (unhang), both cubes and the branch's tip (``BRANCH_B``), since the mug comes down
-    from 0.25 m, the tip's height, and a mug 8 cm wide lowered within 4 cm of the tip's footprint hits it.
-
-    Until the seventh session a mug task kept clear of the mug (its own place on the tree) and one cube only. On
-    CPU (96 layouts) 6 of 11 failed unhangs froze the physics with the mug set down on or against a cube; with both
-    cubes avoided, 8 of 9 failures came at the spot (0.5, -0.04) by the tip (experiments/RESULTS.md)."""
+    from 0.25 m, the tip's height, and a mug 8 cm wide lowered within 4 cm of the tip's footprint hits it."""
     a, b, mug = z[L.CUBE_A_POS][:2], z[L.CUBE_B_POS][:2], z[L.MUG_POS][:2]
     tip = jnp.asarray(BRANCH_B[:2], z.dtype)
     mug_task = task >= 6

@@ -11,7 +11,7 @@ Two kinds of setting, kept apart on purpose:
 Every default names its source in :data:`SOURCES`. REDQ = Chen, Wang, Zhou, Ross, "Randomized Ensembled Double
 Q-Learning", ICLR 2021. RLPD = Ball, Smith, Kostrikov, Levine, "Efficient Online RL with Offline Data", ICML 2023.
 ResFiT = Ankile et al., "Residual Off-Policy RL for Finetuning Behavior Cloning Policies", 2025. SAC = Haarnoja et al.
-2018. DrQ = Kostrikov, Yarats, Fergus 2020. FIND = the paper this project mirrors (see shared/DESIGN.md).
+2018. DrQ = Kostrikov, Yarats, Fergus 2020. FIND = the paper this project mirrors (docs/DESIGN.md).
 """
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ class ActionSpace:
 # The residual's range on the quaternion's components (action units per unit of the actor's output). Half the
 # bound width (1.0) let an untrained actor, following its critic's still random action gradient, drive the
 # quaternion's components near their limit within ~200 actor updates, turning the hand by degrees, and grasps
-# failed (H100 sweep, fifth session: success 0.58 -> 0.15 in 51k online steps); the simulated base policy's errors
+# failed (H100 sweep: success 0.58 -> 0.15 in 51k online steps); the simulated base policy's errors
 # are positional, and 0.05 bounds the turn at the default residual scale 0.1 to about half a degree.
 EE_QUAT_DELTA_RANGE = 0.05
 

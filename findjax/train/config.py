@@ -73,11 +73,11 @@ def _need(cond: bool, field: str, what: str, value: Any):
 # residual TD3 regime (a fixed exploration std of 0.05, no entropy term, the actor 300x slower than the critic
 # and idle for the first 10k critic updates) on REDQ's ensemble. The REDQ / RLPD defaults of findjax.rl.config
 # (a learned temperature, entropy in the backup, actor at the critic's 3e-4) and faster actors collapsed the base
-# policy on the H100 (fifth session, experiments/RESULTS.md, "Training"): mean success 0.58 -> 0.2-0.33 within
+# policy on the H100 (experiments/NOTES.md, "Training"): mean success 0.58 -> 0.2-0.33 within
 # 0.2-1.3M online steps; these stayed at the base's level.
 RESIDUAL_LEARNER = dict(fixed_std=0.05, learn_temperature=False, backup_entropy=False)
 RESIDUAL_HPARAMS = dict(actor_lr=1e-6, actor_warmup=10_000, init_temperature=1e-6)
-# The gpu preset's actor on top of them (seventeenth session, RESULTS.md "Training" section 8, CPU, one seed): the
+# The gpu preset's actor on top of them (experiments/NOTES.md, "Training", CPU, one seed): the
 # scripted demonstrations in the offline half (the paper's 50 per task), a TD3+BC term that dominates the actor's
 # Q (weight 100), the actor at 1e-4 after 5,000 critic-only updates, faster targets (tau 0.05). With the default
 # base policy (mostly systematic errors) its 285k-step checkpoint read 0.78 (gate on) / 0.80 (gate off) against
@@ -95,7 +95,7 @@ PRESETS: dict[str, dict] = {
     # one GPU: 256 workspaces per member, the paper's learner sizes (UTD 20, batch 256, 2 x 256), 40 chunks of 100
     # vectorised steps = 1.024M online steps per member; 21 evaluation points of 20 rollouts per task (the paper's
     # count) and a final evaluation of 150 per task (a seed's 8-task mean then has a standard error of about 1.4
-    # points at p ~ 0.6). For the 3 x 5 study (15 members in one program) the H100 figures of the fifth session
+    # points at p ~ 0.6). For the 3 x 5 study (15 members in one program) the H100 sweeps' figures
     # (2.0 s per chunk at 4 members, 2.9 s at 8; evaluations 3.5 s / 4.4 s; ~170 s of compiling on a cold cache)
     # extrapolate to ~10 minutes: run it with --time-budget, which stops early, still evaluates, and resumes.
     "gpu": {

@@ -86,7 +86,7 @@ def _over_members(f):
     """``f`` over a leading member axis of size one: ``f`` on every argument's only member, its outputs given the
     axis back. The same computation as ``jax.vmap(f)`` on one member, traced without vmap's batching pass, which
     re-traces every equation of the program: tracing tests/tiny_run.py's evaluator went 50.6 -> 23.9 s and its
-    chunk 30.4 -> 15.6 s on 2 CPU cores (twenty-second session; their XLA compiles, 53-62 s and 72 s, unchanged)."""
+    chunk 30.4 -> 15.6 s on 2 CPU cores (their XLA compiles, 53-62 s and 72 s, unchanged)."""
 
     @functools.wraps(f)
     def one(*args):

@@ -1,58 +1,22 @@
-"""Several devices: the fused training chunk with its workspaces and learner spread over a device mesh.
+"""The fused training chunk over a 1-D device mesh: workspaces sharded, the learner replicated.
 
     from findjax.train import sharding as S
-    mesh = S.make_mesh()                              # 1-D mesh over jax.devices() (every host's, see below)
-    init, chunk = S.make_sharded_train(cfg, mesh)     # cfg: the *global* TrainConfig (totals over all devices)
+    mesh = S.make_mesh()                              # 1-D mesh over jax.devices()
+    init, chunk = S.make_sharded_train(cfg, mesh)     # cfg: the global TrainConfig (totals over all devices)
     state = jax.jit(init)(key, hp, lp)
     state, metrics = jax.jit(chunk, donate_argnums=0)(state, key, hp, lp)
     host_metrics = S.to_host(metrics)                 # numpy, also when shards live on other hosts
 
-JAX's own machinery only: a ``jax.sharding.Mesh`` with one axis (``AXIS`` = "workspaces") over D devices,
-``jax.shard_map`` around ``findjax.train.fused``'s per-device program (``make_train(local_cfg, axis_name=AXIS)``),
-``NamedSharding``-placed global arrays in and out. What each device holds (``local_config``):
-
-- W / D consecutive workspaces (device i: global workspaces ``i*W/D .. (i+1)*W/D - 1``): the MJX state, the base
-  policy state, the loop's counters, the pending transitions. Global arrays are sharded on their workspace axis.
-- its own slice of the online replay, ``online_capacity / D`` rows, filled by its own workspaces only; the
-  replay's ``ptr`` / ``size`` / ``inserted`` / ``refused`` become [D] arrays (one per device: sum them for totals).
-- the offline (demonstration) replay, replicated: it is small (the paper's <= 16k transitions per task).
-- the learner (parameters, targets, Adam states, temperature), replicated and kept identical: each device samples
-  ``batch_size / D`` rows from its own replay slice (and the offline replay) with its own key
-  (``fold_in(key, axis_index)``), so the global minibatch has ``batch_size`` rows; the critic, actor and temperature
-  gradients are ``pmean``-ed over the axis before Adam. Every device's loss is a mean over the same number of rows,
-  so the averaged gradient is exactly the gradient of the loss on the concatenated global batch. The policy noise
-  inside the update is drawn for the global batch and sliced, so on a *given* global batch the D-device update
-  equals the 1-device update (float tolerance; ``tests/test_sharding.py``). Sampling is not the same as one device
-  drawing ``batch_size`` rows from one replay of all workspaces: here each device contributes B/D rows of its own
-  workspaces' data (stratified by device), an unbiased batch of the same size.
-- the shared curriculum history, replicated: each step every device all-gathers the [W/D] judged outcomes of its
-  workspaces and applies all W in global workspace-index order (``curriculum.update(..., axis_name)``), so every
-  device samples from the same competence estimate, equal to the 1-device history. Per-workspace histories are
-  sharded with their workspaces (no communication).
-
-Keys: the chunk and init keys are replicated; every per-workspace random draw uses ``split(key, W)[g]`` for global
-workspace g (``findjax.agent.loop``), so a workspace's trajectory does not depend on D: a D-device run equals a
-1-device *sharded* run of the same total size (exactly, up to float differences in the physics, until the learner
-starts; then only in distribution, since the replay sampling differs). The sharded program is a different random
-stream from ``fused.make_train`` without ``axis_name`` (whose batch-wide draws depend on the batch size).
-
-Communication per vectorised step: one all-gather of W (task, outcome, valid) triples for the curriculum; per critic
-update one all-reduce of the critic's gradient (and per actor update the actor's): the learner's size, not W's.
-
-Multi-host (designed for, only one host tested here): start one process per host with the same code, seed and
-config, and call ``jax.distributed.initialize(coordinator_address, num_processes, process_id)`` (or with no
-arguments on SLURM / TPU / Kubernetes, where JAX finds them) before anything else touches jax. ``jax.devices()``
-then lists every host's devices; ``make_mesh()`` orders them by (process, device id), so each host holds a
-contiguous block of workspaces and the all-gather / all-reduce above run across hosts through the same collectives.
-``cfg`` stays the global configuration (W = workspaces per device * all devices). Every process calls the jitted
-``init`` / ``chunk`` with the same (replicated) arguments; the outputs are global arrays of which each process can
-read only its own devices' shards: read metrics with ``to_host`` (``multihost_utils.process_allgather`` where
-needed), write checkpoints per process (addressable shards) or gather on process 0. Not tested across hosts here.
-
-The learner runs under ``lax.cond(ready, ...)``; with an ``axis_name`` fused.py takes ``ready`` from the smallest
-replay slice over the mesh (``lax.pmin``), so every device starts updating on the same step even when one slice
-fell behind (a refused non-finite row, a workspace without a feasible task) and the update's collectives match.
-The shard_maps still run with ``check_vma=False``: the predicate is equal on every device but not typed as such.
+``jax.shard_map`` around ``fused.make_train(local_config(cfg, D), axis_name=AXIS)``. Each device holds W / D
+consecutive workspaces (sim, policy and loop state, pending transitions) and its own slice of the online replay
+(``ptr`` / ``size`` / ``inserted`` / ``refused`` become [D] arrays); the offline replay, the learner and the shared
+curriculum history are replicated. Each device samples ``batch_size / D`` rows with ``fold_in(key, axis_index)``
+and the gradients are ``pmean``-ed before Adam, so on a given global batch the D-device update equals the 1-device
+one (``tests/test_sharding.py``). The curriculum all-gathers the judged outcomes each step and applies them in
+global workspace order. Per-workspace draws use ``split(key, W)[g]``, so a workspace's trajectory does not depend
+on D until the learner starts. The learner's ``lax.cond`` takes ``ready`` from ``lax.pmin`` over the mesh, so every
+device updates on the same step (hence ``check_vma=False``). Multi-host: call ``jax.distributed.initialize`` first;
+``make_mesh`` orders devices by (process, id); read outputs with ``to_host``. Only one host is tested.
 """
 from __future__ import annotations
 
