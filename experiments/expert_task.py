@@ -2,8 +2,7 @@
 
     python experiments/expert_task.py --task stack --batch 16 --repeats 6 --out stack.npz
     python experiments/expert_task.py --explain stack.npz    # one line per failed episode
-    python experiments/expert_task.py --explain unhang.npz --task unhang_mug  # (--task for files saved before the
-                                                                             #  task was kept in them)
+    python experiments/expert_task.py --explain unhang.npz --task unhang_mug  # --task for files without it
 
 Runs only the chosen task's plan (no ``lax.switch`` over the eight), so a batch of 16 compiles in about a minute
 and then runs in about 10 s on 2 CPU cores; ``--repeats`` batches with fresh layouts reuse the compiled program.

@@ -1,7 +1,7 @@
-"""The table RESULTS.md gives for a sweep: per variant, independent-evaluation success at chosen online steps, the
+"""The table the notes give for a sweep: per variant, independent-evaluation success at chosen online steps, the
 mean of its last evaluations, and the learner's last mean Q and executed correction.
 
-    python experiments/sweep_table.py experiments/results/sweep3_h100.tgz
+    python experiments/sweep_table.py sweep.tgz       # benchmarks/gpu.sh sweep's archive
     python experiments/sweep_table.py runs/sweep --at 0,102400,204800,409600,819200 --last 5
 
 Reads a run folder (``findjax sweep`` / ``findjax train``) or a ``.tgz`` of one (``benchmarks/gpu.sh sweep``).

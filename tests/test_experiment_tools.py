@@ -1,4 +1,4 @@
-"""The analysis commands of experiments/ that RESULTS.md quotes, on small synthetic records (no simulation)."""
+"""The analysis commands of experiments/ that RESULTS.md and NOTES.md quote, on small synthetic records."""
 import importlib.util
 import pathlib
 
@@ -111,7 +111,7 @@ def test_loop_failures_summary_line_counts_episodes_and_recoveries(capsys):
 
 
 def test_residual_probe_problem_base_expert_and_waypoints():
-    """experiments/residual_probe.py's problem (Training section 6 of RESULTS.md): the biased base succeeds on
+    """experiments/residual_probe.py's problem (experiments/NOTES.md): the biased base succeeds on
     part of the episodes, the unbiased command on nearly all; ``approach`` adds a waypoint 6 cm above the
     object, which the hand must reach before the grasp (longer episodes, the same kind of outcome); ``obs_base``
     appends the base's command to the observation."""

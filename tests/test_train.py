@@ -246,7 +246,7 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
 
 
 def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, capsys):
-    """experiments/sweep_table.py (the RESULTS.md sweep tables) on the tiny run: a column per requested
+    """experiments/sweep_table.py (the sweep tables of experiments/NOTES.md) on the tiny run: a column per requested
     evaluation, the last evaluations' mean, the last chunk's mean Q, executed correction and gate-open share; the
     same from a .tgz."""
     import importlib.util
