@@ -1,5 +1,8 @@
 """findjax: massively parallel simulation trainer for FIND (agentic reset-free residual RL for VLA policies).
 
+The design (data flow sim -> agent -> policy -> rl -> train, the state pytrees, the jit boundaries, where the
+robot adapters plug in) is written down in docs/DESIGN.md.
+
 Importing findjax appends ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (see ``findjax._xla``),
 before jax starts, so vmapped MJX runs at full speed on CPU. Import findjax before anything starts jax.
 """
