@@ -1,25 +1,17 @@
-"""A deadlock in jaxlib 0.10's batched LAPACK kernels on CPU, and how findjax avoids it.
+"""Avoid a deadlock of jaxlib 0.10's batched LAPACK kernels on CPU.
 
 jaxlib 0.10's CPU kernels for Cholesky (``potrf``), LU (``getrf``) and triangular solves (``trsm``) may split a
-batch into tasks on XLA:CPU's intra-op thread pool and then block, on a pool thread, until those tasks finish.
-When as many such kernels run at once as the pool has threads (XLA runs independent operations of one program
-concurrently; the pool has one thread per core), every thread waits on tasks that no thread is left to run, and
-the process hangs with no CPU use. Measured on this project's 2-core machine (``gdb``: both pool threads in
-``ParallelBatchMap`` under ``CholeskyFactorization``): two batched Cholesky factorisations of 84 x 28 x 28 float32
-matrices in a jitted loop hang at once, 83 never did in 3,000 iterations; two LU solves of 4096 x 6 x 6 hang; the
-bare simulator at 128 workspaces hung; and a training chunk of 2 x 32 workspaces, whose factorisations are only
-64 x 28 x 28, ran one chunk of 100 steps and hung in the second, so no batch size is safe. MJX factors the mass
-matrix and the Newton solver's Hessian (both nv x nv, nv = 28 for the workspace) with ``cho_factor``, and its
-step runs two of them side by side.
+batch into tasks on XLA:CPU's intra-op thread pool and block a pool thread until they finish. When as many such
+kernels run at once as the pool has threads, every thread waits on tasks no thread is left to run and the process
+hangs. MJX's step runs two batched ``cho_factor`` calls side by side (mass matrix and Newton Hessian, 28 x 28), so
+on 2 cores the simulator hung at 128 workspaces and a 2 x 32-workspace training chunk in its second chunk
+(``gdb``: both pool threads in ``ParallelBatchMap`` under ``CholeskyFactorization``); no batch size is safe.
 
 :func:`apply` wraps the CPU lowerings of ``cholesky_p``, ``lu_p`` and ``triangular_solve_p``: a batch of more than
-one matrix runs as ``lax.map`` over its matrices, one kernel call each, which the kernel cannot split. Numbers are
-unchanged (the same LAPACK routine on the same matrices; a test checks bit equality); given up is the kernel's own
-fan-out over threads, which a 2-core machine does not have to spare (the cost on the simulator is in
-BENCHMARKS.md). It is applied whatever the jaxlib version (jaxlib 0.11's open-source builds are reported to run
-these kernels inline; not checked here: no jaxlib 0.11 wheel for Python 3.11). GPU lowerings are untouched.
-``FINDJAX_KEEP_LAPACK=1`` leaves jax as it is. ``findjax.sim.workspace`` applies it on import (``import findjax``
-itself stays free of jax, for the robot host's adapters).
+one matrix runs as ``lax.map`` over its matrices, one kernel call each. Numbers are unchanged (the same routine on
+the same matrices; a test checks bit equality); the kernel's own fan-out over threads is given up (its cost on the
+simulator: experiments/NOTES.md). GPU lowerings are untouched; ``FINDJAX_KEEP_LAPACK=1`` leaves jax as it is.
+``findjax.sim.workspace`` applies it on import (``import findjax`` itself stays free of jax).
 """
 from __future__ import annotations
 
