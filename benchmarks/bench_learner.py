@@ -12,6 +12,10 @@ same program as an unroll of UTD). Ratios: findjax over flax at the same unroll,
 
     python benchmarks/bench_learner.py            # GPU: full sizes, writes $OUT/bench_learner.json
     python benchmarks/bench_learner.py --quick    # CPU smoke run, tiny sizes and reps
+    python benchmarks/bench_learner.py --batches 256,1024,4096,16384,65536 --seeds 1   # samples/s per batch
+
+``--batches``: for each batch size, one seed, unroll 1, both sides; the figure is learner samples per second
+(batch x critic updates per second), written to ``bench_learner_batches.json``.
 
 Needs only jax, numpy, flax, optax and findjax (findjax.rl imports no MuJoCo).
 """
@@ -38,6 +42,10 @@ def parse():
     ap.add_argument("--reps", type=int, default=None, help="timed update calls per measurement (default 100)")
     ap.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
     ap.add_argument("--skip-flax", action="store_true")
+    ap.add_argument("--batches", default=None,
+                    help="comma list of batch sizes: one seed, unroll 1, both sides, samples/s per batch")
+    ap.add_argument("--min-time", type=float, default=1.0,
+                    help="--batches: seconds each of the 5 timed runs should last (sets the calls per run)")
     ap.add_argument("--unrolls", default=None,
                     help="comma list of UTD-scan unrolls timed on both sides (default 1,4,UTD; --quick: 1,2)")
     return ap.parse_args()
@@ -207,14 +215,18 @@ def n_params(tree):
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
 
 
-def bench(name, fn, state, keys_of, seeds, res):
+def bench(name, fn, state, keys_of, seeds, res, per=None):
     t0 = time.perf_counter()
     state, m = fn(state, keys_of(1))
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
     state, m = fn(state, keys_of(2))
     jax.block_until_ready(state)
-    per = max(REPS // 5, 1)
+    if per is None:
+        per = max(REPS // 5, 1)
+    elif per <= 0:  # calls per timed run from the second call's time: each run lasts about ARGS.min_time
+        per = int(min(max(ARGS.min_time / max(time.perf_counter() - t1, 1e-6), 1), 1000))
     runs = []
     for i in range(5):
         t = time.perf_counter()
@@ -225,7 +237,8 @@ def bench(name, fn, state, keys_of, seeds, res):
     med = float(np.median(runs))
     ups = seeds * per * UTD / med
     loss = np.asarray(m["critic_loss"])
-    res[name] = {"critic_updates_per_s": ups, "update_calls_per_s": per / med, "seeds": seeds,
+    res[name] = {"critic_updates_per_s": ups, "samples_per_s": ups * B, "batch": B,
+                 "update_calls_per_s": per / med, "seeds": seeds, "calls_per_run": per,
                  "first_call_s": compile_s, "runs_s": runs, "critic_loss_last": loss.tolist(),
                  "finite": bool(np.all(np.isfinite(loss)))}
     print(f"{name:>24}: {ups:12.0f} critic updates/s  ({per / med:8.1f} calls/s, {seeds} seed(s), "
@@ -233,7 +246,40 @@ def bench(name, fn, state, keys_of, seeds, res):
     return state
 
 
+def batch_sweep(batches):
+    """Samples/s (batch x critic updates/s) of both sides at each batch size, one seed, unroll 1."""
+    global B
+    dev = jax.devices()[0]
+    res = {"device": str(dev), "device_kind": getattr(dev, "device_kind", ""), "jax": jax.__version__,
+           "sizes": dict(num_q=N, num_min_q=M, hidden=[H, H], utd=UTD, obs=OBS, act=ACT),
+           "work_per_call": f"{UTD} critic updates + 1 actor/temperature update, minibatches drawn in the call",
+           "batches": {}}
+    path = os.path.join(ARGS.out, "bench_learner_batches.json")
+    os.makedirs(ARGS.out, exist_ok=True)
+    for b in batches:
+        B = b
+        row = {}
+        learner, ours_update = ours_update_fn(1)
+        ours = jax.jit(ours_update, donate_argnums=0)
+        st = jax.jit(learner.init)(jax.random.PRNGKey(0), HP)
+        bench(f"findjax_b{b}", lambda s, k: ours(s, k, HP), st, jax.random.PRNGKey, 1, row, per=0)
+        if not ARGS.skip_flax:
+            f_init, f_update = build_flax(1)
+            flax_j = jax.jit(f_update, donate_argnums=0)
+            bench(f"flax_optax_b{b}", flax_j, jax.jit(f_init)(jax.random.PRNGKey(0)), jax.random.PRNGKey, 1, row,
+                  per=0)
+            row["ratio_findjax_over_flax"] = (row[f"findjax_b{b}"]["samples_per_s"]
+                                              / row[f"flax_optax_b{b}"]["samples_per_s"])
+            print(f"batch {b}: findjax / flax samples/s = {row['ratio_findjax_over_flax']:.3f}", flush=True)
+        res["batches"][str(b)] = row
+        with open(path, "w") as f:  # after every size: a cut run keeps what it measured
+            json.dump(res, f, indent=1)
+    print("wrote", path)
+
+
 def main():
+    if ARGS.batches:
+        return batch_sweep([int(b) for b in ARGS.batches.split(",")])
     dev = jax.devices()[0]
     res = {"device": str(dev), "device_kind": getattr(dev, "device_kind", ""), "jax": jax.__version__,
            "quick": ARGS.quick,

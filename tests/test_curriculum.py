@@ -240,3 +240,22 @@ def test_sampled_frequencies_match_P():
     counts = np.bincount(ids, minlength=8)[[0, 1, 2, 3, 4, 5, 7]]
     exp = (w // 2) / 7
     assert ((counts - exp) ** 2 / exp).sum() < 27.86
+
+
+def test_window_in_episodes_scales_with_the_workspaces():
+    """train.window_episodes = e: the shared window holds max(window, ceil(e W / 8)) outcomes per task, about e
+    episodes of every workspace; 0 keeps K = window; it excludes per-workspace windows; the schedule reports K."""
+    from findjax.train import fused
+
+    cfg = fused.TrainConfig(num_workspaces=4096, window_episodes=2.0, min_online=256)
+    assert fused.curriculum_window(cfg) == 1024
+    assert fused.curriculum_window(fused.TrainConfig(num_workspaces=32, window_episodes=2.0)) == 20
+    assert fused.curriculum_window(fused.TrainConfig(num_workspaces=4096)) == C.DEFAULT_WINDOW
+    assert fused.schedule(cfg)["curriculum_window_per_task"] == 1024
+    with pytest.raises(ValueError, match="per_workspace_history"):
+        fused.TrainConfig(window_episodes=1.0, per_workspace_history=True)
+    with pytest.raises(ValueError, match="window_episodes"):
+        fused.TrainConfig(window_episodes=-1.0)
+    # a window that large still keeps the last K in workspace order
+    st = C.update(C.init(1, 1024), jnp.zeros(3000, jnp.int32), jnp.arange(3000) >= 1976)
+    assert int(st.count[0, 0]) == 1024 and float(C.success_rate(st)[0, 0]) == 1.0

@@ -361,6 +361,29 @@ def test_scan_unroll_changes_the_program_not_the_updates(fx):
         config.LearnerConfig(scan_unroll=0)
 
 
+def test_microbatched_critic_gradient_is_the_same_update(fx):
+    """LearnerConfig.critic_microbatches = 8 (the large-batch path: each critic gradient summed over 8 slices of
+    the batch in a scan) gives the same full update (10 critic + 2 actor steps, targets, optimiser states) as the
+    one-shot gradient on the same rows, up to float rounding; a batch that does not split evenly is refused."""
+    hp = config.default_hparams(CFG)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    batches = jax.tree.map(lambda x: x.reshape((10, 64) + x.shape[1:]),
+                           _toy_transitions(640, jax.random.PRNGKey(14), done=0.0))
+    one_shot, m1 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(3), hp)
+    micro = redq.make_learner(dataclasses.replace(CFG, critic_microbatches=8))
+    sliced, m2 = jax.jit(micro.update)(state, batches, jax.random.PRNGKey(3), hp)
+    assert int(sliced.step) == 10 and int(sliced.actor_step) == 2
+    moved = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(state.params.critic),
+                                                              jax.tree.leaves(one_shot.params.critic))]
+    assert max(moved) > 1e-4, "the update did not move the critic: the comparison would be empty"
+    for x, y in zip(jax.tree.leaves(one_shot), jax.tree.leaves(sliced)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-5, atol=2e-6)
+    for k in ("critic_loss", "q_mean", "target_mean"):
+        np.testing.assert_allclose(float(m1[k]), float(m2[k]), rtol=1e-5)
+    with pytest.raises(ValueError, match="critic_microbatches"):
+        dataclasses.replace(CFG, critic_microbatches=3)
+
+
 def test_image_encoder_learns_through_critic_only():
     cfg = config.LearnerConfig(encoder="image", image_shape=(2, 8, 8, 3), image_channels=(2,), image_strides=(2,),
                                image_feature_dim=4, image_shift=1, lang_dim=0, hidden=(8,), num_q=2, num_min_q=2,

@@ -104,3 +104,18 @@ def test_spec_from_config():
     assert spec.obs.shape == (53,) and spec.base_action.shape == (8,) and spec.next_base_action.shape == (8,)
     img = replay.spec_from_config(LearnerConfig(encoder="image", image_shape=(2, 16, 16, 3)))
     assert img.obs.shape == (2, 16, 16, 3) and img.obs.dtype == jnp.uint8
+
+
+def test_bytes_per_transition_and_an_impossible_size_fails_with_its_numbers():
+    """The state encoder's row is 564 B (2 x 53 z floats, 2 x 4 proprio, 3 x 8 actions, task, reward, done); a
+    buffer larger than the device fails at once, naming rows, bytes and the limit; int32 pointers cap capacity."""
+    from findjax.sim import layout as L
+
+    spec = replay.transition_spec((L.Z_SIZE,), proprio_dim=4, act_dim=8)
+    assert replay.bytes_per_transition(spec) == 4 * (2 * 53 + 2 * 4 + 3 * 8 + 3) == 564
+    fp = replay.check_fits({"online": 1000}, spec)
+    assert fp["total_bytes"] == 564_000 and fp["device_bytes"] > fp["total_bytes"]
+    with pytest.raises(ValueError, match=r"online 10,000,000,000,000 rows x 564 B = .* GiB in all > 80% of"):
+        replay.check_fits({"online": 10**13}, spec)
+    with pytest.raises(ValueError, match="int32"):
+        replay.init(SPEC, 2**31)

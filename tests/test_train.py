@@ -55,6 +55,37 @@ def test_tiny_training_end_to_end(reference):
     assert int(st.env_steps[0]) == 150
 
 
+def test_update_schedule_and_replay_ratio_bookkeeping_are_exact(reference):
+    """config.json states the schedule (4 workspaces, batch 32, UTD 2 every step: 2 critic updates per vectorised
+    step, 0.5 per transition, replay ratio 2 x 32 / 4 = 16, 564 B a row); every chunk's record counts the rows
+    the learner sampled (critic updates x batch) against the transitions inserted; once the learner runs every
+    step, a chunk of 50 steps adds exactly 100 critic updates and 3,200 sampled rows."""
+    out, summary = reference
+    sch = json.loads((out / "config.json").read_text())["conventions"]["schedule"]
+    assert sch["critic_updates_per_vectorised_step"] == 2 and sch["critic_updates_per_transition"] == 0.5
+    assert sch["replay_ratio"] == 16 and sch["batch_rows"] == 32 and sch["bytes_per_transition"] == 564
+    recs = records(out / "metrics.jsonl")
+    for r in recs:
+        assert r["rows_sampled"] == r["critic_updates"] * 32
+        assert r["replay_ratio_so_far"] == pytest.approx(r["rows_sampled"] / r["online_inserted"])
+        assert r["online_inserted"] <= r["online_steps"]
+    d_upd = recs[2]["critic_updates"] - recs[1]["critic_updates"]
+    d_ins = recs[2]["online_inserted"] - recs[1]["online_inserted"]
+    assert d_upd == 100 and recs[2]["rows_sampled"] - recs[1]["rows_sampled"] == 3200 and 0 < d_ins <= 200
+    st = summary["state"]
+    assert int(st.learner.step[0]) == 2 * int(st.updates[0]) == recs[-1]["critic_updates"]
+
+
+def test_a_replay_that_cannot_fit_fails_at_start_with_its_numbers(tmp_path):
+    from findjax.train import run
+
+    out = tmp_path / "huge"
+    with pytest.raises(ValueError, match=r"replay does not fit: online \(1 x 2,000,000,000\) 2,000,000,000 rows "
+                                         r"x 564 B = 1050.53 GiB"):
+        run.run("cpu", TINY + ["train.online_capacity=2000000000"], out=str(out), quiet=True)
+    assert not out.exists()
+
+
 def test_chunk_episodes_leave_untasked_episodes_out_of_windows_and_counts():
     """An episode with task -1 (nothing marked feasible, e.g. under the feasibility study's false-infeasible
     noise) is counted on its own; the window, the per-task counts and the oracle's rate see only real tasks."""

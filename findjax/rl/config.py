@@ -138,6 +138,8 @@ class LearnerConfig:
     actor_every: int = 20                         # one actor + temperature update per this many critic updates
     scan_unroll: int = 1                          # critic steps per iteration of the update's scan (lax.scan's
                                                   # unroll): fewer loop iterations, a longer compile; same numbers
+    critic_microbatches: int = 1                  # each critic gradient accumulated over this many equal slices of
+                                                  # the batch: the same update, a k-th of the activations at once
     backup_entropy: bool = True
     learn_temperature: bool = True
     use_weight_decay: bool = False                # apply Hparams.*_weight_decay (AdamW); off: plain Adam
@@ -165,6 +167,8 @@ class LearnerConfig:
              f"need 1 <= num_min_q <= num_q, got num_min_q={self.num_min_q}, num_q={self.num_q}")
         need(self.batch_size > 0 and self.utd > 0 and self.actor_every > 0, "batch_size, utd, actor_every > 0")
         need(self.scan_unroll >= 1, f"scan_unroll must be >= 1, got {self.scan_unroll}")
+        need(self.critic_microbatches >= 1 and self.batch_size % self.critic_microbatches == 0,
+             f"batch_size ({self.batch_size}) must be a multiple of critic_microbatches ({self.critic_microbatches})")
         need(self.utd % self.actor_every == 0, f"utd ({self.utd}) must be a multiple of actor_every "
              f"({self.actor_every})")
 

@@ -12,15 +12,10 @@ every ``cfg.actor_every`` of them (a nested scan, so no ``cond`` turns into both
 (close over a ``batch_fn``: ``jax.vmap(lambda s, k, h: learner.update(s, batch_fn, k, h))``).
 
 The residual (ResFiT): ``a_comb = clip(a_base + residual_scale * delta_range * u, low, high)`` with
-``u = tanh(...)`` from the actor, the quaternion renormalised for ``ee_pose`` actions. The actor sees
-``[features, proprio, z_l, a_base]``, the critic ``[features, proprio, z_l]`` and the (combined / executed) action.
-
-Critic target (REDQ, with the entropy backup of SAC / RLPD):
-    y = r + gamma (1 - done) (min_{i in S} Q_targ_i(x', a') - temperature * log pi(u' | x', a_base')),
-    a' = combine(a_base', u'), S = M of the N heads drawn without replacement (only those M heads are evaluated),
-and every head regresses to the same ``y``. Actor loss: ``E[temperature * log pi - mean_i Q_i(x, a_comb)]``.
-Encoder and language projection are trained through the critic loss only: the actor loss takes their output
-under ``stop_gradient``. Targets (critic, encoder, projection) follow by Polyak averaging with ``tau``.
+``u = tanh(...)`` from the actor. The losses (REDQ's target, the critic's regression, the actor's Q + BC objective)
+live in :mod:`findjax.rl.losses`; this module holds the state, the optimiser steps and the update schedule. With
+``cfg.critic_microbatches = k`` each critic gradient is accumulated over k equal slices of the batch (the same
+update, a k-th of the activations alive at once: for batches of tens of thousands of rows).
 
 Data-parallel over devices (``make_learner(cfg, axis_name=...)``, run inside ``shard_map`` / ``pmap``): each device
 holds a block of ``cfg.batch_size`` rows of the global minibatch (``D * cfg.batch_size`` rows in all); the critic,
@@ -41,10 +36,12 @@ import jax
 import jax.numpy as jnp
 
 from findjax.rl import adam as adam_lib
+from findjax.rl import losses as L
 from findjax.rl import networks
 from findjax.rl.config import ActionSpace, Hparams, LearnerConfig, default_hparams  # noqa: F401 (re-export)
 from findjax.rl.encoders import encoder_from_config
 from findjax.rl.language import make_language_projection
+from findjax.rl.losses import combine_actions, draw_heads  # noqa: F401 (re-export)
 from findjax.rl.replay import Transition
 
 Params = Any
@@ -76,26 +73,6 @@ class LearnerState(NamedTuple):
     actor_step: jax.Array  # int32, actor updates done
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# residual combination and the critic gate
-# ---------------------------------------------------------------------------------------------------------------
-def combine_actions(space: ActionSpace, a_base: jax.Array, u: jax.Array, residual_scale) -> jax.Array:
-    """``clip(a_base + residual_scale * delta_range * u, low, high)``; for ``ee_pose`` the quaternion (3:7) is then
-    renormalised (falling back to the base's quaternion if the sum is ~0). ``residual_scale`` may be traced."""
-    low = jnp.asarray(space.low, jnp.float32)
-    high = jnp.asarray(space.high, jnp.float32)
-    dr = jnp.asarray(space.delta_range, jnp.float32)
-    a = jnp.clip(a_base + residual_scale * dr * u, low, high)
-    if space.renormalise_quat:
-        q = a[..., 3:7]
-        n = jnp.linalg.norm(q, axis=-1, keepdims=True)
-        qb = a_base[..., 3:7]
-        qb = qb / jnp.maximum(jnp.linalg.norm(qb, axis=-1, keepdims=True), 1e-12)
-        q = jnp.where(n > 1e-6, q / jnp.maximum(n, 1e-12), qb)
-        a = jnp.concatenate([a[..., :3], q, a[..., 7:]], axis=-1)
-    return a
-
-
 def gate_select(q_comb: jax.Array, q_base: jax.Array, gate_delta, gate_on) -> jax.Array:
     """True where the combined action is executed: ``q_comb - q_base > gate_delta``, or everywhere if gate off
     (``gate_on <= 0.5``). ``q_*`` are ensemble means; ``gate_delta`` and ``gate_on`` may be traced."""
@@ -119,18 +96,6 @@ class Learner(NamedTuple):
     actor_step: Callable[..., tuple]          # (state, batch, key, hparams) -> (state, metrics)
 
 
-def draw_heads(key: jax.Array, n: int, m: int) -> jax.Array:
-    """``m`` distinct indices of ``range(n)``, every subset (in every order) equally likely: the first ``m`` of a
-    random permutation, found by ranking ``n`` random words (ties broken by index) instead of sorting them. On a
-    GPU ``jax.random.permutation`` is a sort kernel in every critic step; the ranks are a compare and a sum over an
-    ``[n, n]`` array, which XLA fuses with their neighbours."""
-    bits = jax.random.bits(key, (n,), jnp.uint32)
-    i = jnp.arange(n)
-    before = (bits[None, :] < bits[:, None]) | ((bits[None, :] == bits[:, None]) & (i[None, :] < i[:, None]))
-    rank = jnp.sum(before, axis=1)  # a permutation of range(n)
-    return jnp.sum(jnp.where(rank[None, :] == jnp.arange(m)[:, None], i[None, :], 0), axis=1)
-
-
 def polyak(target: Params, online: Params, tau) -> Params:
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
@@ -138,8 +103,7 @@ def polyak(target: Params, online: Params, tau) -> Params:
 def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learner:
     """The learner's pure functions. ``axis_name`` (default None: one device): average gradients and metrics over
     that mapped axis (see the module docstring); ``cfg.batch_size`` is then the rows per device."""
-    space = cfg.action_space
-    A = space.dim
+    A = cfg.action_space.dim
     enc = encoder_from_config(cfg)
     lang = make_language_projection(cfg.lang_dim)
     x_dim = enc.feature_dim + cfg.proprio_dim + lang.out_dim
@@ -147,45 +111,20 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         x_dim + A, A, cfg.hidden, layer_norm=cfg.actor_layer_norm, init_std=cfg.init_std,
         log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, fixed_std=cfg.fixed_std)
     critic_net = networks.make_critic(x_dim, A, cfg.hidden, cfg.num_q, layer_norm=cfg.critic_layer_norm)
+    nets = L.Nets(cfg, enc, lang, actor_net, critic_net, axis_name)
     opt = adam_lib.adam(b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps)
-    augment = cfg.encoder == "image"
-    N, M = cfg.num_q, cfg.num_min_q
     G, K = cfg.utd // cfg.actor_every, cfg.actor_every
     sharded = axis_name is not None
 
     def _mean(tree):  # over devices (identity on one)
         return jax.lax.pmean(tree, axis_name) if sharded else tree
 
-    def _device_key(key):  # a per-device key where draws should be independent across devices
-        return jax.random.fold_in(key, jax.lax.axis_index(axis_name)) if sharded else key
-
-    def _sample_batch(actor_p, x, a_base, key):
-        """Policy sample for the learner's [B] rows; sharded: this device's rows of the global batch's draw."""
-        mean, log_std = actor_dist(actor_p, x, a_base)
-        if not sharded:
-            return actor_net.sample(mean, log_std, key)
-        n = mean.shape[0]
-        off = jax.lax.axis_index(axis_name) * n
-        n_all = n * jax.lax.axis_size(axis_name)
-
-        def place(v):  # this device's rows at their global offset (the other rows' values are never used)
-            return jax.lax.dynamic_update_slice_in_dim(jnp.zeros((n_all,) + v.shape[1:], v.dtype), v, off, 0)
-
-        u, logp = actor_net.sample(place(mean), place(log_std), key)
-        return jax.lax.dynamic_slice_in_dim(u, off, n, 0), jax.lax.dynamic_slice_in_dim(logp, off, n, 0)
-
     # ---- pieces ------------------------------------------------------------------------------------------------
     def features(encoder_p, lang_p, obs, proprio, task, key=None):
-        f = enc.apply(encoder_p, obs, key if augment else None)
-        parts = [f]
-        if cfg.proprio_dim:
-            parts.append(proprio.astype(jnp.float32))
-        if lang.out_dim:
-            parts.append(lang.apply(lang_p, task))
-        return jnp.concatenate(parts, axis=-1)
+        return L.features(nets, encoder_p, lang_p, obs, proprio, task, key)
 
     def actor_dist(actor_p, x, a_base):
-        return actor_net.apply(actor_p, jnp.concatenate([x, a_base], axis=-1))
+        return L.actor_dist(nets, actor_p, x, a_base)
 
     def sample_residual(actor_p, x, a_base, key):
         mean, log_std = actor_dist(actor_p, x, a_base)
@@ -195,9 +134,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         return actor_net.mode(actor_dist(actor_p, x, a_base)[0])
 
     def combine(a_base, u, residual_scale):
-        return combine_actions(space, a_base, u, residual_scale)
-
-    delta_range = jnp.asarray(space.delta_range, jnp.float32)
+        return L.combine_actions(cfg.action_space, a_base, u, residual_scale)
 
     def init(key, hparams: Hparams | None = None):
         hp = default_hparams(cfg) if hparams is None else hparams
@@ -213,27 +150,10 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
     # ---- critic ------------------------------------------------------------------------------------------------
     def critic_target(state, batch, key, hp):
         k_aug, k_pi, k_sub = jax.random.split(key, 3)
-        return _critic_target(state, batch, k_aug, k_pi, k_sub, hp)
-
-    def _critic_target(state, batch, k_aug, k_pi, k_sub, hp):
-        p, t = state.params, state.target
-        k_aug = _device_key(k_aug) if augment else k_aug
-        x_next = jax.lax.stop_gradient(features(p.encoder, p.lang, batch.next_obs, batch.next_proprio, batch.task,
-                                                k_aug))
-        u_next, logp_next = _sample_batch(p.actor, x_next, batch.next_base_action, k_pi)
-        a_next = combine(batch.next_base_action, u_next, hp.residual_scale)
-        xt_next = features(t.encoder, t.lang, batch.next_obs, batch.next_proprio, batch.task, k_aug)
-        heads = draw_heads(k_sub, N, M)  # M of N without replacement
-        q_next = jnp.min(critic_net.apply(networks.subset_heads(t.critic, heads), xt_next, a_next), axis=0)
-        if cfg.backup_entropy:
-            q_next = q_next - jnp.exp(state.log_temp) * logp_next
-        y = batch.reward + hp.gamma * (1.0 - batch.done) * q_next
-        return jax.lax.stop_gradient(y)
+        return L.critic_target(nets, state.params, state.target, state.log_temp, batch, k_aug, k_pi, k_sub, hp)
 
     def critic_loss(group, y, batch, key):
-        x = features(group.encoder, group.lang, batch.obs, batch.proprio, batch.task, key)
-        q = critic_net.apply(group.critic, x, batch.action)  # [N, B]
-        return jnp.mean(jnp.square(q - y)), q
+        return L.critic_loss(nets, group, y, batch, key)
 
     def critic_step(state, batch, key, hp):
         return _critic_step(state, batch, jax.random.split(key, 4), hp)
@@ -241,11 +161,11 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
     def _critic_step(state, batch, keys, hp):
         # keys [4]: target augmentation, next-action sample, target-head subset, online augmentation (one split
         # per step: on a GPU the update is launch-bound, and every split is a kernel)
-        y = _critic_target(state, batch, keys[0], keys[1], keys[2], hp)
-        k_aug = _device_key(keys[3]) if augment else keys[3]
         p = state.params
+        y = L.critic_target(nets, p, state.target, state.log_temp, batch, keys[0], keys[1], keys[2], hp)
+        k_aug = L.device_key(nets, keys[3]) if nets.augment else keys[3]
         group = CriticGroup(p.critic, p.encoder, p.lang)
-        (loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(group, y, batch, k_aug)
+        (loss, q), grads = L.critic_grads(nets, group, y, batch, k_aug, cfg.critic_microbatches)
         grads = _mean(grads)
         updates, copt = opt.update(grads, state.critic_opt, group, lr=hp.critic_lr,
                                    weight_decay=hp.critic_weight_decay if cfg.use_weight_decay else 0.0,
@@ -262,34 +182,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
     # ---- actor and temperature ---------------------------------------------------------------------------------
     def actor_loss(params, log_temp, batch, key, hp):
         k_aug, k_pi = jax.random.split(key)
-        return _actor_loss(params, log_temp, batch, k_aug, k_pi, hp)
-
-    def _actor_loss(params, log_temp, batch, k_aug, k_pi, hp):
-        # features through stop_gradient: encoder and language projection learn from the critic loss only
-        k_aug = _device_key(k_aug) if augment else k_aug
-        x = jax.lax.stop_gradient(features(params.encoder, params.lang, batch.obs, batch.proprio, batch.task, k_aug))
-        u, logp = _sample_batch(params.actor, x, batch.base_action, k_pi)
-        a = combine(batch.base_action, u, hp.residual_scale)
-        q = jnp.mean(critic_net.apply(jax.lax.stop_gradient(params.critic), x, a), axis=0)
-        temp = jax.lax.stop_gradient(jnp.exp(log_temp))
-        # TD3+BC on the demonstration rows: the squared distance to the demonstrated action, in units of the
-        # largest correction per dimension. Those rows are the batch's first round(offline_fraction * B)
-        # (replay.sample_mixed's layout; the caller passes the fraction it sampled with). Sharded, B is a device's
-        # share, sampled on that device in the same layout (a pre-sampled global batch split over devices is
-        # read share by share). The demonstrated action is first clipped to what the residual can reach from the
-        # row's base action (+- one largest correction per dimension): a demonstrated step the residual cannot
-        # produce (the simulator's base releasing the gripper early, 2 % of the demonstration steps, a gripper
-        # difference of 20 largest corrections) would otherwise weigh ~400x a reachable one in the squared
-        # distance and push the residual to its bound on those rows instead of teaching the reachable rest
-        reach = hp.residual_scale * delta_range
-        unit = reach + 1e-6
-        target = jnp.clip(batch.action, batch.base_action - reach, batch.base_action + reach)
-        bc = jnp.mean(jnp.square((a - target) / unit), axis=-1)
-        n = bc.shape[0]
-        demo = (jnp.arange(n) < jnp.round(hp.offline_fraction * n)).astype(bc.dtype)
-        loss = jnp.mean(temp * logp - q + hp.bc_weight * demo * bc)
-        return loss, {"log_prob": logp, "q_pi": q, "residual_abs": jnp.mean(jnp.abs(a - batch.base_action)),
-                      "bc": jnp.sum(demo * bc) / jnp.maximum(jnp.sum(demo), 1.0)}
+        return L.actor_loss(nets, params, log_temp, batch, k_aug, k_pi, hp)
 
     def actor_step(state, batch, key, hp):
         return _actor_step(state, batch, jax.random.split(key), hp)
@@ -298,7 +191,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         p = state.params
 
         def loss_of_actor(actor_p):
-            return _actor_loss(p._replace(actor=actor_p), state.log_temp, batch, keys[0], keys[1], hp)
+            return L.actor_loss(nets, p._replace(actor=actor_p), state.log_temp, batch, keys[0], keys[1], hp)
 
         (loss, aux), grads = jax.value_and_grad(loss_of_actor, has_aux=True)(p.actor)
         grads = _mean(grads)
@@ -338,7 +231,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
         def critic_body(st, xs):
             k, b = xs
             if sampled:
-                b = batches(_device_key(k[0]))  # each device draws from its own replay slice
+                b = batches(L.device_key(nets, k[0]))  # each device draws from its own replay slice
             return _critic_step(st, b, k[1:], hp)
 
         def group_body(st, xs):
@@ -346,7 +239,7 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learne
             st, cm = jax.lax.scan(critic_body, st, (k[:K], b), unroll=min(cfg.scan_unroll, K))
             k_actor = k[K]
             if sampled:
-                b_actor = batches(_device_key(k_actor[0]))
+                b_actor = batches(L.device_key(nets, k_actor[0]))
             else:
                 b_actor = jax.tree.map(lambda x: x[-1], b)  # the group's last minibatch (as RLPD)
             st, am = _actor_step(st, b_actor, k_actor[1:3], hp)

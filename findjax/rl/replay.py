@@ -16,6 +16,8 @@ outside ``[0, num_tasks)`` when given) and adds it to ``refused``.
 """
 from __future__ import annotations
 
+import math
+import os
 from typing import NamedTuple
 
 import jax
@@ -63,9 +65,47 @@ def spec_from_config(cfg) -> Transition:
     return transition_spec(enc.obs_shape, cfg.proprio_dim, cfg.act_dim, enc.obs_dtype)
 
 
+MAX_CAPACITY = 2**31 - 1  # the write pointer and the counts are int32
+
+
+def bytes_per_transition(spec: Transition) -> int:
+    """Bytes one stored row takes (every field of ``spec``; the state encoder's z: 564 B)."""
+    return int(sum(math.prod(s.shape) * jnp.dtype(s.dtype).itemsize for s in spec))
+
+
+def device_memory_bytes(device=None) -> tuple[int, str]:
+    """(bytes a program may allocate on ``device``, where the number comes from): the allocator's limit where
+    the backend reports one (GPU), else the host's physical memory (CPU)."""
+    dev = jax.devices()[0] if device is None else device
+    try:
+        stats = dev.memory_stats() or {}
+    except Exception:  # noqa: BLE001 (backends without memory statistics)
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]), f"{dev.platform}:{getattr(dev, 'device_kind', '')} bytes_limit"
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")), "host physical memory"
+
+
+def check_fits(rows: dict, spec: Transition, device=None, share: float = 0.8) -> dict:
+    """Raise ValueError naming the numbers if the buffers ``rows`` ({name: rows in all, members included}) of
+    ``spec`` would take more than ``share`` of the device's memory (the rest: the simulator, the learner, XLA's
+    workspace). Returns the footprint (bytes per transition, bytes per buffer, total, the limit)."""
+    per = bytes_per_transition(spec)
+    need = {k: int(n) * per for k, n in rows.items()}
+    total = sum(need.values())
+    limit, source = device_memory_bytes(device)
+    out = {"bytes_per_transition": per, "rows": {k: int(n) for k, n in rows.items()}, "bytes": need,
+           "total_bytes": total, "device_bytes": limit, "device_bytes_source": source, "share": share}
+    if total > share * limit:
+        parts = ", ".join(f"{k} {int(rows[k]):,} rows x {per} B = {need[k] / 2**30:.2f} GiB" for k in rows)
+        raise ValueError(f"replay does not fit: {parts}; {total / 2**30:.2f} GiB in all > {share:.0%} of "
+                         f"{limit / 2**30:.2f} GiB ({source}); lower train.online_capacity or the members")
+    return out
+
+
 def init(spec: Transition, capacity: int) -> ReplayState:
-    if capacity <= 0:
-        raise ValueError(f"replay.init: capacity must be positive, got {capacity}")
+    if capacity <= 0 or capacity > MAX_CAPACITY:
+        raise ValueError(f"replay.init: capacity must be in [1, {MAX_CAPACITY}] (int32 pointers), got {capacity}")
     data = jax.tree.map(lambda s: jnp.zeros((capacity,) + tuple(s.shape), s.dtype), spec)
     z = jnp.zeros((), jnp.int32)
     return ReplayState(data, z, z, z, z)

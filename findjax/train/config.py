@@ -105,6 +105,21 @@ PRESETS: dict[str, dict] = {
                       learner=dict(hidden=(256, 256), batch_size=256, utd=20, actor_every=20, **RESIDUAL_LEARNER)),
         "hparams": dict(RESIDUAL_HPARAMS, **DEMO_BC_HPARAMS),
     },
+    # one member, 4096 workspaces, one GPU (H100 / H200): the gpu preset's per-update learner (ResFiT's residual
+    # regime, the demonstrations and the TD3+BC actor), its batch grown 32x and its UTD halved so that the replay
+    # ratio (rows sampled per transition inserted) stays at the gpu preset's 20 (10 x 8192 / 4096) while the
+    # critic updates per vectorised step halve (10: the targets, tau 0.05 per update, move half as far per step of
+    # the workspaces). Critic updates per transition: 0.0024 (gpu preset: 0.078). The curriculum's window holds
+    # ~2 episodes of every workspace (K = 1024 per task: experiments/curriculum_scale.py). 2M online rows x 564 B =
+    # 1.1 GB. Run it with --time-budget (about 20 s a chunk of 50 steps on an H100 with its compile first).
+    "scale": {
+        "run": dict(chunks=400, eval_every=1_638_400, eval_rollouts=16, final_eval_rollouts=48, checkpoint_every=0,
+                    demos_per_task=50),
+        "train": dict(num_workspaces=4096, chunk_steps=50, min_online=65_536, online_capacity=2_000_000,
+                      window_episodes=2.0,
+                      learner=dict(hidden=(256, 256), batch_size=8192, utd=10, actor_every=10, **RESIDUAL_LEARNER)),
+        "hparams": dict(RESIDUAL_HPARAMS, **DEMO_BC_HPARAMS),
+    },
 }
 
 

@@ -10,9 +10,15 @@ curriculum, next task), inserts the transitions into the on-device replay, and r
 both functions over seeds and over those values runs a sweep in one program. Shapes and loop lengths (number of
 workspaces, K, batch size, UTD, chunk length) live in the static ``TrainConfig``: one program per value.
 
-Scale conventions (written into every results file by the caller): an "online step" is one transition of one
-workspace, so one vectorised step adds ``num_workspaces`` online steps; the learner runs ``utd`` critic updates
-every ``update_every`` vectorised steps, i.e. ``utd / (update_every * num_workspaces)`` updates per transition.
+Scale conventions (written into every results file by the caller, :func:`schedule`): an "online step" is one
+transition of one workspace, so one vectorised step adds ``num_workspaces`` online steps; the learner runs ``utd``
+critic updates every ``update_every`` vectorised steps, i.e. ``utd / (update_every * num_workspaces)`` updates per
+transition, and samples ``utd * batch_size / (update_every * num_workspaces)`` rows per transition inserted (the
+replay ratio; offline and online rows together).
+
+The curriculum's shared window: ``window`` judged outcomes per task, or with ``window_episodes = e > 0`` the last
+``max(window, ceil(e * num_workspaces / 8))`` per task, i.e. about the last ``e`` episodes of every workspace, a
+span of time that does not shrink as the workspaces grow (:func:`curriculum_window`).
 
 Transitions: (z, base action, executed action) at step t, the judge's (possibly noisy) verdict as a sparse reward
 at the episode's last step, done at every episode end (the next task is another MDP), and the base action at t+1
@@ -22,6 +28,7 @@ task is -1 (no feasible task, awaiting recovery) are not inserted; the replay re
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -38,6 +45,7 @@ from findjax.rl.config import Hparams, LearnerConfig, ee_pose_space
 from findjax.rl.redq import LearnerState, make_learner
 from findjax.sim.layouts import LayoutConfig
 from findjax.sim.workspace import SimConfig, Workspace
+from findjax.tasks import NUM_TASKS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +56,8 @@ class TrainConfig:
     min_online: int = 256  # online transitions before the learner starts
     online_capacity: int = 100_000
     offline_capacity: int = 1  # >1 when demonstrations are loaded (see findjax.policy.demos)
-    window: int = C.DEFAULT_WINDOW  # K of the curriculum
+    window: int = C.DEFAULT_WINDOW  # K of the curriculum (the least K with window_episodes)
+    window_episodes: float = 0.0  # > 0: the shared window holds ~this many episodes of every workspace
     stale_episodes: int = 5
     per_workspace_history: bool = False
     learner: LearnerConfig = dataclasses.field(default_factory=lambda: LearnerConfig(
@@ -62,9 +71,53 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name}: a positive integer, got {v!r}")
+        if not (self.window_episodes >= 0 and math.isfinite(self.window_episodes)):
+            raise ValueError(f"TrainConfig.window_episodes: finite and >= 0, got {self.window_episodes!r}")
+        if self.window_episodes > 0 and self.per_workspace_history:
+            raise ValueError("TrainConfig.window_episodes sizes the shared window; per_workspace_history keeps one "
+                             "window per workspace: set one of them")
+        if self.online_capacity > R.MAX_CAPACITY:
+            raise ValueError(f"TrainConfig.online_capacity ({self.online_capacity}) exceeds {R.MAX_CAPACITY} rows "
+                             "(int32 pointers)")
         if self.min_online < self.learner.batch_size:
             raise ValueError(f"TrainConfig.min_online ({self.min_online}) must be >= learner.batch_size "
                              f"({self.learner.batch_size})")
+
+
+def curriculum_window(cfg: TrainConfig) -> int:
+    """K, the judged outcomes per task in the curriculum's window(s)."""
+    if cfg.window_episodes <= 0:
+        return cfg.window
+    return max(cfg.window, math.ceil(cfg.window_episodes * cfg.num_workspaces / NUM_TASKS))
+
+
+def transition_spec(cfg: TrainConfig) -> R.Transition:
+    return R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim, cfg.learner.act_dim)
+
+
+def schedule(cfg: TrainConfig, devices: int = 1) -> dict:
+    """The update schedule in the units a reader compares across sizes (``devices``: the data-parallel shards,
+    ``cfg`` being one device's share; the batch is then ``devices * batch_size`` rows)."""
+    lc = cfg.learner
+    W, B = cfg.num_workspaces * devices, lc.batch_size * devices
+    per_step = lc.utd / cfg.update_every
+    return {
+        "online_steps_per_vectorised_step": W,
+        "batch_rows": B,
+        "critic_updates_per_vectorised_step": per_step,
+        "actor_updates_per_vectorised_step": per_step / lc.actor_every,
+        "critic_updates_per_transition": per_step / W,
+        "replay_ratio": per_step * B / W,  # rows sampled (offline + online) per transition inserted
+        "curriculum_window_per_task": curriculum_window(cfg),
+        "bytes_per_transition": R.bytes_per_transition(transition_spec(cfg)),
+    }
+
+
+def check_replay_fits(cfg: TrainConfig, members: int = 1, device=None) -> dict:
+    """ValueError naming the numbers if the members' online and offline buffers would not fit the device."""
+    return R.check_fits({f"online ({members} x {cfg.online_capacity:,})": members * cfg.online_capacity,
+                         f"offline ({members} x {cfg.offline_capacity:,})": members * cfg.offline_capacity},
+                        transition_spec(cfg), device)
 
 
 class TrainState(NamedTuple):
@@ -92,12 +145,11 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
         a_exec, info = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, True)
         return a_exec
 
-    loop_init, loop_step = make_loop(ws, W, base_reset, base_act, layout=cfg.layout, window=cfg.window,
+    loop_init, loop_step = make_loop(ws, W, base_reset, base_act, layout=cfg.layout, window=curriculum_window(cfg),
                                      stale_episodes=cfg.stale_episodes,
                                      per_workspace_history=cfg.per_workspace_history, action_fn=action_fn,
                                      axis_name=axis_name)
-    spec = R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim,
-                             cfg.learner.act_dim)
+    spec = transition_spec(cfg)
 
     def init(key, hp: Hparams, lp: LoopParams, offline: R.ReplayState | None = None,
              curriculum: C.CurriculumState | None = None) -> TrainState:

@@ -47,7 +47,7 @@ from findjax.rl.redq import make_learner
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.config import ConfigError, Resolved, merge, parse_overrides, resolve, to_jsonable
-from findjax.train.fused import make_train
+from findjax.train.fused import check_replay_fits, curriculum_window, make_train, schedule
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
 INIT_STREAM, CHUNK_STREAM, EVAL_STREAM, DEMO_STREAM = 0, 1, 2, 3
@@ -116,6 +116,7 @@ class Trainer:
         of full length is most of a tiny run's time. Results of such a trainer are not the policy's success."""
         cfg = res.train
         self.cfg, self.run_cfg, self.S, self.eval_horizon = cfg, res.run, num_members, eval_horizon
+        self.footprint = check_replay_fits(cfg, num_members)  # before anything is allocated or compiled
         self.ws = ws = Workspace(cfg.sim)
         init, chunk = make_train(cfg, ws)
         over = _over_members if num_members == 1 else jax.vmap
@@ -134,7 +135,7 @@ class Trainer:
             evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn,
                                       horizon=eval_horizon)
             self.evaluate = jax.jit(over(evaluate))
-        window = cfg.window
+        window = curriculum_window(cfg)
         self.curriculum_from = jax.jit(jax.vmap(
             lambda s, f: C.init_from_outcomes(s, f, num_scopes=cfg.num_workspaces if cfg.per_workspace_history
                                               else 1, window=window)))
@@ -300,6 +301,7 @@ def run(
     stop_after_chunks: int | None = None,
     deadline: float | None = None,
     final_reserve_s: float = 0.0,
+    t_origin: float | None = None,
 ) -> dict:
     """Run (or resume) a training run into the folder ``out``; returns the summary.
 
@@ -312,7 +314,10 @@ def run(
     first one's time being mostly its compile). A run stopped so is checkpointed
     and resumable, and its final evaluation (``run.final_eval_rollouts``) still runs, labelled with the online
     steps reached (``summary["stopped_by_budget"]``).
+    ``t_origin``: a ``time.perf_counter()`` value the records' ``wall_s_process`` count from (default: this call's
+    start; the study passes its process's start, so imports and compiles count).
     """
+    t_process = time.perf_counter() if t_origin is None else t_origin  # wall-clock: compiles included
     res = resolve_run(preset, overrides)
     rows, hp, lp = members_of(res, variants)
     tr = trainer or Trainer(res, len(rows))
@@ -341,6 +346,8 @@ def run(
         "online_steps_per_chunk": W * cfg.chunk_steps,
         "critic_updates_per_vectorised_step": cfg.learner.utd / cfg.update_every,
         "critic_updates_per_transition": cfg.learner.utd / (cfg.update_every * W),
+        "schedule": schedule(cfg),
+        "replay_footprint": tr.footprint,
         "members": "variants x seeds, vmapped in one program; metrics and evals are per member",
     }
     dev = jax.devices()[0]
@@ -392,7 +399,8 @@ def run(
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"],
                    "eval_index": index, "online_steps": online, "mean_success": float(rate.mean()),
                    "success": {NAMES[t]: float(rate[t]) for t in range(8)},
-                   "episodes": {NAMES[t]: int(n[t]) for t in range(8)}, "eval_s": round(dt, 2)}
+                   "episodes": {NAMES[t]: int(n[t]) for t in range(8)}, "eval_s": round(dt, 2),
+                   "wall_s_process": round(time.perf_counter() - t_process, 2)}
             evals_log.log(online, _flat(rec))
             recs.append(rec)
         return r, recs
@@ -424,7 +432,8 @@ def run(
         state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
         # one transfer per chunk: the chunk's metrics and the counters the log reads
         m, h = jax.device_get((m, dict(
-            env_steps=state.env_steps, updates=state.updates, episodes=state.loop.episodes.sum(-1),
+            env_steps=state.env_steps, updates=state.updates, critic_steps=state.learner.step,
+            inserted=state.online.inserted, episodes=state.loop.episodes.sum(-1),
             replay=state.online.size, refused=state.online.refused, interv=state.loop.interventions.sum(1),
             p_task=C.success_rate(state.loop.curriculum))))  # p_task [S, scopes, 8], interv [S, 4]
         dt = time.perf_counter() - tc
@@ -439,6 +448,12 @@ def run(
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"], "chunk": c,
                    "online_steps": online, "vectorised_steps": int(h["env_steps"][i]),
                    "critic_updates": int(h["updates"][i]) * cfg.learner.utd,
+                   # rows sampled by the learner (offline + online) per online transition inserted, so far
+                   "rows_sampled": int(h["critic_steps"][i]) * cfg.learner.batch_size,
+                   "online_inserted": int(h["inserted"][i]),
+                   "replay_ratio_so_far": (int(h["critic_steps"][i]) * cfg.learner.batch_size
+                                           / max(int(h["inserted"][i]), 1)),
+                   "wall_s_process": round(time.perf_counter() - t_process, 2),
                    "episodes": int(h["episodes"][i]),
                    **ep,
                    "rolling_success": float(np.mean(windows[i])) if windows[i] else None,
