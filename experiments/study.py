@@ -5,6 +5,8 @@
     python experiments/study.py feasibility --preset gpu --seeds 5 --out runs/feasibility
     python experiments/study.py ablation ... --time-budget 540 --final-reserve 110   # fit a 10-minute command
     python experiments/study.py ablation ... --resume        # continue a study cut by a time limit
+    python experiments/study.py ablation --preset scale --seeds 3 --out /tmp/ablation_scale \
+        --time-budget 540 --final-reserve 60                     # 3 variants x 3 seeds x 4096 workspaces
 
 Studies (variants x seeds run as members of one program, on paired seeds):
 - ``ablation``: full FIND, no curriculum (uniform over feasible tasks), no critic gate (always execute the
@@ -28,6 +30,7 @@ import sys
 import time
 
 _T0 = time.monotonic()  # --time-budget counts from the process's start (imports and compiles included)
+_T0_PERF = time.perf_counter()  # the records' wall_s_process count from here too
 
 import findjax  # noqa: F401
 
@@ -129,7 +132,7 @@ def main(argv=None) -> int:
         return 0
     summary = run_mod.run(a.preset, over, out=str(out), variants=STUDIES[a.study], resume=a.resume,
                           stop_after_chunks=a.stop_after_chunks,
-                          deadline=None if a.time_budget is None else _T0 + a.time_budget,
+                          deadline=None if a.time_budget is None else _T0 + a.time_budget, t_origin=_T0_PERF,
                           final_reserve_s=a.final_reserve)
     cfg = json.loads((out / "config.json").read_text())
     if summary["stopped_by_budget"]:

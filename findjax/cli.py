@@ -7,6 +7,7 @@ import sys
 import time
 
 _T0 = time.monotonic()  # --time-budget counts from the process's start (imports and compiles included)
+_T0_PERF = time.perf_counter()  # the records' wall_s_process count from here too
 
 import findjax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 
@@ -57,7 +58,7 @@ def _cmd_train(args) -> int:
     try:
         res = run.run(preset=args.preset, overrides=_train_overrides(args), out=args.out,
                       variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume,
-                      deadline=None if args.time_budget is None else _T0 + args.time_budget,
+                      deadline=None if args.time_budget is None else _T0 + args.time_budget, t_origin=_T0_PERF,
                       final_reserve_s=args.final_reserve)
     except ConfigError as e:
         print(f"findjax {args.cmd}: configuration error: {e}", file=sys.stderr)

@@ -111,9 +111,9 @@ PRESETS: dict[str, dict] = {
     # critic updates per vectorised step halve (10: the targets, tau 0.05 per update, move half as far per step of
     # the workspaces). Critic updates per transition: 0.0024 (gpu preset: 0.078). The curriculum's window holds
     # ~2 episodes of every workspace (K = 1024 per task: experiments/curriculum_scale.py). 2M online rows x 564 B =
-    # 1.1 GB. Run it with --time-budget (about 20 s a chunk of 50 steps on an H100 with its compile first).
+    # 1.1 GB. Run it with --time-budget / --resume (experiments/RESULTS.md, "FIND at scale").
     "scale": {
-        "run": dict(chunks=400, eval_every=1_638_400, eval_rollouts=16, final_eval_rollouts=48, checkpoint_every=0,
+        "run": dict(chunks=400, eval_every=1_638_400, eval_rollouts=32, final_eval_rollouts=32, checkpoint_every=0,
                     demos_per_task=50),
         "train": dict(num_workspaces=4096, chunk_steps=50, min_online=65_536, online_capacity=2_000_000,
                       window_episodes=2.0,

@@ -347,7 +347,7 @@ def run(
         "critic_updates_per_vectorised_step": cfg.learner.utd / cfg.update_every,
         "critic_updates_per_transition": cfg.learner.utd / (cfg.update_every * W),
         "schedule": schedule(cfg),
-        "replay_footprint": tr.footprint,
+        "replay_footprint": check_replay_fits(cfg, S),  # the offline buffer sized by the demonstrations
         "members": "variants x seeds, vmapped in one program; metrics and evals are per member",
     }
     dev = jax.devices()[0]

@@ -69,7 +69,7 @@ from findjax.agent.loop import LoopState
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig
 from findjax.rl.redq import make_learner
-from findjax.train.fused import TrainConfig, TrainState, make_train
+from findjax.train.fused import TrainConfig, TrainState, curriculum_window, make_train
 
 AXIS = "workspaces"
 
@@ -106,7 +106,8 @@ def local_learner_config(cfg: LearnerConfig, num_devices: int) -> LearnerConfig:
 
 def local_config(cfg: TrainConfig, num_devices: int) -> TrainConfig:
     """One device's share of the global ``cfg``: W / D workspaces, online_capacity / D replay rows, batch_size / D
-    learner rows, ceil(min_online / D) rows of its own slice before the learner starts."""
+    learner rows, ceil(min_online / D) rows of its own slice before the learner starts, the global curriculum
+    window."""
     d = int(num_devices)
     if d < 1:
         raise ValueError(f"num_devices: at least 1, got {num_devices}")
@@ -117,6 +118,8 @@ def local_config(cfg: TrainConfig, num_devices: int) -> TrainConfig:
     return dataclasses.replace(cfg, num_workspaces=cfg.num_workspaces // d,
                                online_capacity=cfg.online_capacity // d,
                                min_online=math.ceil(cfg.min_online / d),
+                               # the shared curriculum window gathers every device's outcomes: the global K
+                               window=curriculum_window(cfg), window_episodes=0.0,
                                learner=local_learner_config(cfg.learner, d))
 
 
