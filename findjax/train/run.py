@@ -417,6 +417,7 @@ def run(
                   flush=True)
 
     rec_last, done_here, stopped_by_budget = [], 0, False
+    k_roll = curriculum_window(cfg)  # the rolling success: the last K judged outcomes, the curriculum's K
     last_chunk_s = last_eval_s = 0.0
     for c in range(start_chunk, rc.chunks):
         if deadline is not None and done_here > 1:  # the first chunk's time includes its compile
@@ -442,7 +443,7 @@ def run(
         p_task, interv = h["p_task"], h["interv"]
         rec_last = []
         for i in range(S):
-            ep, windows[i] = chunk_episodes(ended[i], task[i], judged[i], oracle[i], windows[i], cfg.window)
+            ep, windows[i] = chunk_episodes(ended[i], task[i], judged[i], oracle[i], windows[i], k_roll)
             upd = np.asarray(m["updated"][i])
             lm = {k: (float(np.asarray(v[i])[upd].mean()) if upd.any() else None) for k, v in m["learner"].items()}
             rec = {"member": i, "variant": rows[i]["variant"], "seed_index": rows[i]["seed_index"], "chunk": c,
