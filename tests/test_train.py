@@ -76,6 +76,20 @@ def test_update_schedule_and_replay_ratio_bookkeeping_are_exact(reference):
     assert int(st.learner.step[0]) == 2 * int(st.updates[0]) == recs[-1]["critic_updates"]
 
 
+def test_scale_preset_states_its_schedule():
+    """The scale preset: one member of 4096 workspaces, batch 8192, 10 critic and 1 actor update per vectorised
+    step, replay ratio 20 (the gpu preset's), K = 1024 judged outcomes per task, 2M rows of 564 B."""
+    from findjax.train import fused
+
+    res = resolve("scale")
+    assert res.run.seeds == 1 and res.train.num_workspaces == 4096
+    sch = fused.schedule(res.train)
+    assert sch["replay_ratio"] == 20 == fused.schedule(resolve("gpu").train)["replay_ratio"]
+    assert sch["critic_updates_per_vectorised_step"] == 10 and sch["actor_updates_per_vectorised_step"] == 1
+    assert sch["curriculum_window_per_task"] == 1024 and sch["batch_rows"] == 8192
+    assert res.train.online_capacity * sch["bytes_per_transition"] == 1_128_000_000
+
+
 def test_a_replay_that_cannot_fit_fails_at_start_with_its_numbers(tmp_path):
     from findjax.train import run
 
