@@ -109,7 +109,7 @@ def test_spec_from_config():
 def test_bytes_per_transition_and_an_impossible_size_fails_with_its_numbers():
     """The state encoder's row is 564 B (2 x 53 z floats, 2 x 4 proprio, 3 x 8 actions, task, reward, done); a
     buffer larger than the device fails at once, naming rows, bytes and the limit; int32 pointers cap capacity."""
-    from findjax.sim import layout as L
+    from findjax.sim import scene as L
 
     spec = replay.transition_spec((L.Z_SIZE,), proprio_dim=4, act_dim=8)
     assert replay.bytes_per_transition(spec) == 4 * (2 * 53 + 2 * 4 + 3 * 8 + 3) == 564
