@@ -43,7 +43,7 @@ def bench_mjx(ws: Workspace, n: int, steps: int, reps: int = 3) -> dict:
     return {
         "workspaces": n, "control_steps": steps, "compile_s": round(compile_s, 1), "run_s": [round(t, 4) for t in times],
         "env_steps_per_s": round(sps), "physics_steps_per_s": round(sps * ws.n_substeps),
-        "unstable": int(states.unstable.sum()),
+        "unstable": int(states.unstable.sum()), "overflow_steps": int(states.overflow.sum()), "impl": ws.impl,
     }
 
 
@@ -71,12 +71,19 @@ def bench_native(ws: Workspace, batch: int = 256, nstep: int = 200) -> dict:
             "env_steps_per_s_equiv": round(batch * nstep / dt / ws.n_substeps)}
 
 
-def make_variant(spec: str) -> Workspace:
-    """A workspace for a variant: "max_contact_points=24,iterations=2,matmul_precision=highest" (SimConfig fields,
-    the model's custom numerics or its opt fields)."""
-    import dataclasses
+def _number_or_str(v: str):
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return v
 
-    from mujoco import mjx
+
+def make_variant(spec: str, impl: str = "jax") -> Workspace:
+    """A workspace for a variant: "max_contact_points=24,iterations=2,matmul_precision=highest" (SimConfig fields,
+    the model's custom numerics or its opt fields), on ``impl`` unless the spec names one."""
+    import dataclasses
 
     from findjax.sim.workspace import SimConfig
 
@@ -87,9 +94,10 @@ def make_variant(spec: str) -> Workspace:
         if k not in defaults:
             model_kv.append((k, v))
         elif v == "None" or defaults[k] is None:
-            sim_kw[k] = None if v == "None" else v
+            sim_kw[k] = None if v == "None" else _number_or_str(v)
         else:
             sim_kw[k] = type(defaults[k])(v)
+    sim_kw.setdefault("impl", impl)
     ws = Workspace(SimConfig(**sim_kw))
     m = ws.mj_model
     for k, v in model_kv:
@@ -98,8 +106,26 @@ def make_variant(spec: str) -> Workspace:
             m.numeric_data[m.numeric_adr[nid]] = float(v)
         else:
             setattr(m.opt, k, type(getattr(m.opt, k))(float(v)))
-    ws.model = mjx.put_model(m, impl="jax")
+    ws.model = ws.put_model()
     return ws
+
+
+def pick_variant(res: dict) -> tuple[str, str]:
+    """(label, overrides) of the fastest variant in a results file whose unstable count stays within the
+    default's (at most 1.5x + 5 of the same size's default row); ("default", "") when none beats the default."""
+    best, best_sps = ("default", ""), 0.0
+    for k, r in res.items():
+        if not k.startswith("variant_") or "env_steps_per_s" not in r:
+            continue
+        n = r["workspaces"]
+        ref = next((v for kk, v in res.items() if kk.startswith("mjx_") and kk.endswith(f"_N{n}")), None)
+        if not ref or "env_steps_per_s" not in ref:
+            continue
+        stable = r["unstable"] <= 1.5 * ref["unstable"] + 5
+        if stable and r["env_steps_per_s"] > max(best_sps, 1.02 * ref["env_steps_per_s"]):
+            best, best_sps = (k[len("variant_"):].rsplit("_N", 1)[0], r["overrides"]), r["env_steps_per_s"]
+    print("picked", best, flush=True)
+    return best
 
 
 def main(argv=None):
@@ -110,27 +136,43 @@ def main(argv=None):
     p.add_argument("--no-native", action="store_true")
     p.add_argument("--variants", default="", help='e.g. "cp24:max_contact_points=24;it2:iterations=2"')
     p.add_argument("--variant-sizes", default="4096")
+    p.add_argument("--impl", default="jax", help="the MJX implementation of the main rows and the variants")
+    p.add_argument("--label", default="", help="a prefix for the result keys (several runs in one file)")
+    p.add_argument("--pick-from", default="", help="a bench_sim JSON: time its fastest variant at --sizes instead")
     a = p.parse_args(argv)
-    ws = Workspace()
+    if a.pick_from:
+        label, spec = pick_variant(json.load(open(a.pick_from)))  # the default's rows are in that file already
+        a.variants, a.variant_sizes, a.sizes = (f"{label}:{spec}", a.sizes, "") if spec else ("", "", a.sizes)
+    sizes = [int(s) for s in a.sizes.split(",") if s]
+    vsizes = [int(s) for s in a.variant_sizes.split(",") if s]
+    base = f"warp_max_workspaces={max(sizes + vsizes)}" if a.impl == "warp" else ""
+    ws = make_variant(base, a.impl)
     m = ws.mj_model
-    res = {"device": str(jax.devices()[0]), "jax": jax.__version__, "mujoco": mujoco.__version__,
+    res = {"device": str(jax.devices()[0]), "jax": jax.__version__, "mujoco": mujoco.__version__, "impl": a.impl,
+           "xla_flags": os.environ.get("XLA_FLAGS", ""),
            "model": {"nq": m.nq, "nv": m.nv, "ngeom": m.ngeom, "timestep": m.opt.timestep,
                      "substeps": ws.n_substeps, "solver_iterations": m.opt.iterations,
-                     "ls_iterations": m.opt.ls_iterations}}
-    for n in [int(s) for s in a.sizes.split(",")]:
-        res[f"mjx_N{n}"] = r = bench_mjx(ws, n, a.steps)
-        print(json.dumps(r), flush=True)
+                     "ls_iterations": m.opt.ls_iterations,
+                     "warp_budgets": [ws.warp_contacts, ws.warp_njmax] if a.impl == "warp" else None}}
+
+    def record(key, fn):
+        try:
+            res[key] = r = fn()
+        except Exception as e:  # a failed row is reported, the others still run
+            res[key] = r = {"error": repr(e)[:2000]}
+        print(key, json.dumps(r), flush=True)
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=1)
+
+    for n in sizes:
+        record(f"{a.label}mjx_{a.impl}_N{n}", lambda: bench_mjx(ws, n, a.steps))
     for var in filter(None, a.variants.split(";")):
         label, spec = var.split(":")
-        wv = make_variant(spec)
-        for n in [int(s) for s in a.variant_sizes.split(",")]:
-            res[f"variant_{label}_N{n}"] = r = dict(bench_mjx(wv, n, a.steps), overrides=spec)
-            print(json.dumps(r), flush=True)
+        wv = make_variant(",".join(filter(None, [base, spec])), a.impl)
+        for n in vsizes:
+            record(f"{a.label}variant_{label}_N{n}", lambda: dict(bench_mjx(wv, n, a.steps), overrides=spec))
     if not a.no_native:
-        res["native_cpu"] = r = bench_native(ws)
-        print(json.dumps(r), flush=True)
-    with open(a.out, "w") as f:
-        json.dump(res, f, indent=1)
+        record("native_cpu", lambda: bench_native(ws))
     print(json.dumps(res))
 
 

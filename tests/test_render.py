@@ -89,7 +89,7 @@ def test_state_inputs_batches_and_errors(ws):
     def state(qpos):
         d = mjx.make_data(ws.model).replace(qpos=jnp.asarray(qpos))
         z = jnp.zeros(qpos.shape[:-1])
-        return WorkspaceState(d, jnp.zeros(qpos.shape[:-1] + (8,)), z.astype(bool), z.astype(jnp.int32), z.astype(jnp.int32))
+        return WorkspaceState(d, jnp.zeros(qpos.shape[:-1] + (8,)), z.astype(bool), *[z.astype(jnp.int32)] * 3)
 
     ref = R.render_frames(ws, np.stack([q0, q1]), cameras=("third_person",), size=SIZE)
     one = R.render_frames(ws, state(batch), cameras=("third_person",), size=SIZE, index=1)

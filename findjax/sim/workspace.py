@@ -19,6 +19,12 @@ Host code that wants an exception instead calls ``check_action`` first.
 
 Unstable physics (a non-finite or exploding state after a step) is detected per workspace: the step is undone
 (the pre-step state is kept), ``unstable`` is set and stays set until the workspace is re-laid out.
+
+Two MJX implementations (``SimConfig.impl``): ``"jax"`` (XLA; every allowed contact slot computed every step) and
+``"warp"`` (MuJoCo Warp's CUDA kernels through MJX, needs warp-lang: ``pip install findjax[warp]``). Warp holds
+contacts and constraint rows in fixed budgets (``naconmax`` contacts shared by all workspaces of a batch,
+``njmax`` rows per workspace), sized here from the scene (``Workspace.warp_budgets``). A step that overflows a
+budget is treated as unstable physics (undone, ``unstable`` set) and counted in ``overflow``: never silent.
 """
 from __future__ import annotations
 
@@ -73,6 +79,12 @@ class SimConfig:
     # JAX's default, which on NVIDIA Ampere/Hopper GPUs is TF32 (10-bit mantissa) and "highest" forces true float32.
     # XLA:CPU computes float32 either way. BENCHMARKS.md has the GPU throughput and instability of both.
     matmul_precision: str | None = None
+    impl: str = "jax"  # MJX implementation: "jax" or "warp" (MuJoCo Warp; needs warp-lang)
+    # Warp budgets (impl="warp" only): contacts per workspace and constraint rows per workspace (None: sized from
+    # the scene, see Workspace.warp_budgets); max_workspaces sizes the contact pool the batch shares
+    warp_contacts: int | None = None
+    warp_njmax: int | None = None
+    warp_max_workspaces: int = 16384
     # workspace box for end-effector targets (world frame, metres)
     ee_low: tuple = (0.2, -0.45, 0.0)
     ee_high: tuple = (0.85, 0.45, 0.55)
@@ -82,6 +94,13 @@ class SimConfig:
         ok = (None, "default", "high", "highest", "tensorfloat32", "float32", "bfloat16", "bfloat16_3x", "fastest")
         if self.matmul_precision not in ok:
             raise ValueError(f"SimConfig.matmul_precision: one of {ok}, got {self.matmul_precision!r}")
+        if self.impl not in ("jax", "warp"):
+            raise ValueError(f"SimConfig.impl: 'jax' or 'warp', got {self.impl!r}")
+        for k in ("warp_contacts", "warp_njmax"):
+            if getattr(self, k) is not None and int(getattr(self, k)) < 1:
+                raise ValueError(f"SimConfig.{k}: a positive count or None, got {getattr(self, k)!r}")
+        if int(self.warp_max_workspaces) < 1:
+            raise ValueError(f"SimConfig.warp_max_workspaces: a positive count, got {self.warp_max_workspaces!r}")
 
 
 class WorkspaceState(NamedTuple):
@@ -90,6 +109,7 @@ class WorkspaceState(NamedTuple):
     unstable: jax.Array  # bool: physics went non-finite / exploded; the workspace needs re-layout
     bad_action: jax.Array  # int32: count of actions replaced or clamped for being invalid
     t: jax.Array  # int32: control steps since reset
+    overflow: jax.Array  # int32: control steps undone for a Warp contact / constraint budget overflow (jax: 0)
 
 
 class Thresholds(NamedTuple):
@@ -153,7 +173,16 @@ class Workspace:
         self.n_substeps = int(round(config.ctrl_dt / m.opt.timestep))
         if abs(self.n_substeps * m.opt.timestep - config.ctrl_dt) > 1e-9:
             raise ValueError(f"ctrl_dt={config.ctrl_dt} is not a multiple of the timestep {m.opt.timestep}")
-        self.model = mjx.put_model(m, impl="jax")
+        self.impl = config.impl
+        if self.impl == "warp":
+            from mujoco.mjx import warp as mjxw
+
+            if not mjxw.WARP_INSTALLED:
+                raise RuntimeError("SimConfig.impl='warp' needs warp-lang (pip install 'findjax[warp]'), which does "
+                                   "not import here")
+            self.warp_contacts, self.warp_njmax = self.warp_budgets()
+            self._warp_template = self._warp_data_template()
+        self.model = self.put_model()
         name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
         self.arm_qadr = np.array([m.jnt_qposadr[name(mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ARM_JOINTS])
         self.arm_dadr = np.array([m.jnt_dofadr[name(mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ARM_JOINTS])
@@ -176,6 +205,62 @@ class Workspace:
         self.init = jax.jit(self.init)
         self.step = jax.jit(self.step)
 
+    def put_model(self) -> mjx.Model:
+        """``mj_model`` on the device for this workspace's impl (call again after editing ``mj_model``)."""
+        model = mjx.put_model(self.mj_model, impl=self.impl)
+        if self.impl == "warp":
+            # Warp prints every overflow from its kernels: keep the budget ones (also counted, ``overflow``), not
+            # the solver's iteration-limit notices (a few Newton iterations per step is this scene's design)
+            from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType as O
+
+            quiet = int(O.ALL & ~(O.ITERATIONS | O.LS_ITERATIONS))
+            model = model.replace(opt=model.opt.replace(_impl=model.opt._impl.replace(warn_overflow=quiet)))
+        return model
+
+    def warp_budgets(self) -> tuple[int, int]:
+        """(contacts, constraint rows) per workspace for impl="warp": the config's, else sized from the scene.
+
+        Contacts: the JAX path's contact slots (the allowed geom pairs' contacts under ``max_geom_pairs`` /
+        ``max_contact_points``), and at least one per allowed pair (Warp's broad phase keeps a candidate slot for
+        each overlapping pair). Rows: the JAX path's row count for that many contacts (pyramidal cones: 2 (condim
+        - 1) rows a contact, plus the joint limits and equality rows it allocates)."""
+        cfg, m = self.config, self.mj_model
+        dj = mjx.make_data(mjx.put_model(m, impl="jax"), impl="jax")
+        ncon_jax, nefc_jax = int(dj._impl.contact.dist.shape[0]), int(dj._impl.efc_J.shape[0])
+        pairs = 0
+        for a in range(m.ngeom):
+            for b in range(a + 1, m.ngeom):
+                allowed = (m.geom_contype[a] & m.geom_conaffinity[b]) | (m.geom_contype[b] & m.geom_conaffinity[a])
+                if allowed and m.body_weldid[m.geom_bodyid[a]] != m.body_weldid[m.geom_bodyid[b]]:
+                    pairs += 1
+        pairs += m.npair
+        contacts = int(cfg.warp_contacts or max(ncon_jax, pairs))
+        rows_per_contact = 2 * (int(m.geom_condim.max()) - 1) if m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL \
+            else int(m.geom_condim.max())
+        other_rows = max(0, nefc_jax - rows_per_contact * ncon_jax)
+        njmax = int(cfg.warp_njmax or rows_per_contact * contacts + other_rows)
+        return contacts, njmax
+
+    def _warp_data_template(self):
+        """One workspace's Warp Data on the host, as numpy leaves; the contact pool (shared by the batch,
+        ``naconmax`` long) as (shape, dtype, fill) so that programs fill it on the device instead of carrying
+        it as a constant."""
+        with contextlib.redirect_stdout(sys.stderr):
+            d = mjx.make_data(self.mj_model, impl="warp", njmax=self.warp_njmax, device=jax.devices("cpu")[0],
+                              naconmax=self.warp_contacts * int(self.config.warp_max_workspaces))
+
+        def leaf(x):
+            x = np.asarray(x)
+            if x.size > 4096 and (x.size == 0 or np.all(x == x.flat[0])):
+                return ("fill", x.shape, x.dtype, x.flat[0] if x.size else 0)
+            return x
+
+        return jax.tree.map(leaf, d)
+
+    def _warp_make_data(self) -> mjx.Data:
+        fill = lambda x: jnp.full(x[1], x[3], x[2]) if isinstance(x, tuple) and x and x[0] == "fill" else jnp.asarray(x)  # noqa: E731
+        return jax.tree.map(fill, self._warp_template, is_leaf=lambda x: isinstance(x, tuple) and x[:1] == ("fill",))
+
     # ------------------------------------------------------------------ state
     def make_data(self, qpos: jax.Array) -> mjx.Data:
         """Data at ``qpos`` at rest, with every position-dependent quantity the observations read (body, geom,
@@ -188,9 +273,15 @@ class Workspace:
         leaving them out took the cold test suite from 1076 s to 767 s on 2 cores (``python -m pytest``). The
         poses agree with a full ``mjx.forward`` to float rounding (tests/test_workspace.py checks them against
         C MuJoCo)."""
+        m = self.model
+        if self.impl == "warp":
+            # Warp: data built per workspace (inside the caller's vmap, as Playground's resets do); the contact
+            # pool is shared by the batch. Warp's MJX exposes no separate position stages: a full forward.
+            d = self._warp_make_data()
+            d = d.replace(qpos=qpos.astype(d.qpos.dtype), ctrl=jnp.asarray(self.home_ctrl, d.ctrl.dtype))
+            return mjx.forward(m, d)
         d = mjx.make_data(self.model)
         d = d.replace(qpos=qpos.astype(d.qpos.dtype), ctrl=jnp.asarray(self.home_ctrl, d.ctrl.dtype))
-        m = self.model
         with jax.default_matmul_precision(self.config.matmul_precision):
             for stage in (mjx.kinematics, mjx.com_pos, mjx.camlight, mjx.tendon, mjx.crb, mjx.factor_m,
                           mjx.transmission):
@@ -205,7 +296,8 @@ class Workspace:
         d = self.make_data(qpos)
         ee = d.site_xpos[self.ee_site]
         a0 = jnp.concatenate([ee, jnp.asarray(DOWN_QUAT, ee.dtype), jnp.zeros((1,), ee.dtype)])
-        return WorkspaceState(d, a0, jnp.array(False), jnp.array(0, jnp.int32), jnp.array(0, jnp.int32))
+        zero = jnp.array(0, jnp.int32)
+        return WorkspaceState(d, a0, jnp.array(False), zero, zero, zero)
 
     def restart(self, state: WorkspaceState, object_qpos: jax.Array, relayout: jax.Array,
                 home: jax.Array) -> WorkspaceState:
@@ -231,8 +323,10 @@ class Workspace:
             state.last_action.dtype)
         zero = jnp.zeros_like(state.t)
         fresh = WorkspaceState(dn, a0, jnp.where(relayout, False, state.unstable),
-                               jnp.where(relayout, zero, state.bad_action), jnp.where(relayout, zero, state.t))
-        return jax.tree.map(lambda a, b: jnp.where(arm, a, b), fresh, state)
+                               jnp.where(relayout, zero, state.bad_action), jnp.where(relayout, zero, state.t),
+                               jnp.where(relayout, zero, state.overflow))
+        out = jax.tree.map(lambda a, b: jnp.where(arm, a, b), fresh._replace(data=None), state._replace(data=None))
+        return out._replace(data=state.data.where(arm, dn))  # Data.where: Warp's shared contact pool kept whole
 
     def relayout(self, state: WorkspaceState, object_qpos: jax.Array, where: jax.Array) -> WorkspaceState:
         """Scene recovery: where ``where`` is true, replace the objects and drawer (qpos[9:]), zero their
@@ -282,9 +376,10 @@ class Workspace:
         action, n_bad = self.sanitize(state, action.astype(state.last_action.dtype))
         d0 = state.data
         with jax.default_matmul_precision(self.config.matmul_precision):
-            q_target = self.ik_targets(d0, action)
-            finger = FINGER_OPEN * (1.0 - action[7:8])
-            ctrl = jnp.concatenate([q_target, finger]).astype(d0.ctrl.dtype)
+            with jax.named_scope("findjax_ik"):
+                q_target = self.ik_targets(d0, action)
+                finger = FINGER_OPEN * (1.0 - action[7:8])
+                ctrl = jnp.concatenate([q_target, finger]).astype(d0.ctrl.dtype)
             d = d0.replace(ctrl=ctrl)
             d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
         ok = (
@@ -292,15 +387,29 @@ class Workspace:
             & jnp.all(jnp.isfinite(d.qvel))
             & (jnp.max(jnp.abs(d.qvel)) < self.config.unstable_qvel)
         )
+        over = self.budget_overflow(d)
+        ok = ok & ~over
         good = ok & ~state.unstable
-        d = jax.tree.map(lambda new, old: jnp.where(good, new, old), d, d0)
+        d = d0.where(good, d)
         return WorkspaceState(
             data=d,
             last_action=action,
             unstable=state.unstable | ~ok,
             bad_action=state.bad_action + n_bad,
             t=state.t + 1,
+            overflow=state.overflow + (over & ~state.unstable).astype(jnp.int32),
         )
+
+    def budget_overflow(self, d: mjx.Data) -> jax.Array:
+        """bool: the step ran out of a Warp contact or constraint budget (contacts or rows were dropped);
+        always False for impl="jax", whose buffers hold every allowed contact. The solver's iteration-limit
+        notices are not overflows."""
+        if self.impl != "warp":
+            return jnp.array(False)
+        from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType as O
+
+        mask = int(O.ALL & ~(O.ITERATIONS | O.LS_ITERATIONS))
+        return (d._impl.overflow & mask) != 0
 
     # ------------------------------------------------------------ observation
     def proprio(self, state: WorkspaceState) -> jax.Array:
