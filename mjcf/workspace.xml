@@ -7,8 +7,10 @@
     MuJoCo Playground's Panda environments, so throughput compares like with like.
   - implicitfast integrator: implicit in the joint damping and actuator velocity terms, so stiff position servos
     and damped finger joints stay stable at 5 ms; cheaper than full implicit (no Coriolis derivatives).
-  - Newton solver with 4 iterations and 8 line-search iterations: Newton converges in a few iterations on these
-    small problems; more iterations bought no measurable drift reduction for resting stacks (see tests).
+  - Newton solver with 4 iterations and 4 line-search iterations: Newton converges in a few iterations on these
+    small problems; more iterations bought no measurable drift reduction for resting stacks (see tests). The
+    solver is two thirds of an MJX step on the GPU: 8 -> 4 line-search iterations ran 1.2x faster with the same
+    unstable-physics count, 2 Newton iterations 1.4x faster with 24x as many (BENCHMARKS.md).
   - pyramidal friction cones (MJX's fast path), eulerdamp off (the implicitfast integrator already handles
     damping; the extra Euler damping solve costs time on GPU).
 
@@ -30,7 +32,7 @@
 -->
 <mujoco model="findjax_workspace">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" integrator="implicitfast" iterations="4" ls_iterations="8" cone="pyramidal"
+  <option timestep="0.005" integrator="implicitfast" iterations="4" ls_iterations="4" cone="pyramidal"
           solver="Newton" impratio="1">
     <flag eulerdamp="disable"/>
   </option>
