@@ -15,7 +15,7 @@ def _cmd_rollout(args) -> int:
     from findjax.sim import demo
 
     res = demo.run(num_workspaces=args.workspaces, steps=args.steps, seed=args.seed, out=args.out,
-                   render=not args.no_render)
+                   render=not args.no_render, impl=args.impl)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -138,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="runs/rollout")
     r.add_argument("--no-render", action="store_true")
+    r.add_argument("--impl", choices=("jax", "warp"), default="jax", help="MJX implementation (warp: needs warp-lang)")
     r.set_defaults(fn=_cmd_rollout)
 
     d = sub.add_parser("demos", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset",

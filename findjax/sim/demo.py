@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from findjax.sim.layouts import sample_layout
-from findjax.sim.workspace import DOWN_QUAT, Workspace
+from findjax.sim.workspace import DOWN_QUAT, SimConfig, Workspace
 
 WAYPOINTS = np.array(
     [
@@ -61,8 +61,8 @@ def make_rollout(ws: Workspace, steps: int):
 
 
 def run(num_workspaces: int = 8, steps: int = 150, seed: int = 0, out: str = "runs/rollout", render: bool = True,
-        fps: int = 25) -> dict:
-    ws = Workspace()
+        fps: int = 25, impl: str = "jax") -> dict:
+    ws = Workspace(SimConfig(impl=impl, warp_max_workspaces=max(1, num_workspaces)))
     states = fresh_states(ws, num_workspaces, seed)
     rollout = make_rollout(ws, steps)
     t0 = time.perf_counter()
@@ -76,6 +76,7 @@ def run(num_workspaces: int = 8, steps: int = 150, seed: int = 0, out: str = "ru
     env_steps = num_workspaces * steps
     result = {
         "device": str(jax.devices()[0]),
+        "impl": ws.impl,
         "num_workspaces": num_workspaces,
         "control_steps": steps,
         "ctrl_dt_s": ws.config.ctrl_dt,
@@ -85,6 +86,7 @@ def run(num_workspaces: int = 8, steps: int = 150, seed: int = 0, out: str = "ru
         "physics_steps_per_s": round(env_steps * ws.n_substeps / run_s, 1),
         "realtime_factor": round(env_steps * ws.config.ctrl_dt / run_s, 2),
         "unstable_workspaces": int(states.unstable.sum()),
+        "budget_overflow_steps": int(states.overflow.sum()),
     }
     outdir = pathlib.Path(out)
     outdir.mkdir(parents=True, exist_ok=True)

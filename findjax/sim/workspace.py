@@ -180,6 +180,11 @@ class Workspace:
             if not mjxw.WARP_INSTALLED:
                 raise RuntimeError("SimConfig.impl='warp' needs warp-lang (pip install 'findjax[warp]'), which does "
                                    "not import here")
+            import warp
+
+            # no banner or per-kernel load lines on stdout (commands print JSON there); warnings still show
+            warp.config.quiet = True
+            warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
             self.warp_contacts, self.warp_njmax = self.warp_budgets()
             self._warp_template = self._warp_data_template()
         self.model = self.put_model()
