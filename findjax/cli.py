@@ -99,7 +99,7 @@ def _cmd_rollout(args) -> int:
     from findjax.sim import rollout
 
     res = rollout.run(num_workspaces=args.workspaces, steps=args.steps, seed=args.seed, out=args.out,
-                      render=not args.no_render)
+                      render=not args.no_render, impl=args.impl)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -303,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="seed of the layouts")
     r.add_argument("--out", default="runs/rollout", help="folder for the clip and frames")
     r.add_argument("--no-render", action="store_true", help="skip the clip (no OpenGL needed)")
+    r.add_argument("--impl", choices=("jax", "warp"), default="jax", help="MJX implementation (warp: needs warp-lang)")
     r.set_defaults(fn=_cmd_rollout)
 
     from findjax.tasks import TIME_LIMIT
