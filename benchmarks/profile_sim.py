@@ -107,7 +107,7 @@ def kernel_times(trace_dir: str) -> dict:
 
 
 def profile_size(ws, n: int, steps: int) -> dict:
-    from findjax.sim.demo import fresh_states, make_rollout
+    from findjax.sim.rollout import fresh_states, make_rollout
 
     states = fresh_states(ws, n)
     rollout = make_rollout(ws, steps)
