@@ -10,7 +10,8 @@ entry of ``script`` (then falls back to ``Ok()``):
   OpenAI: an HTTP error status with an OpenAI-style error body;
 - ``Hangup(refuse_next=0)``: drop the connection without answering (a server dying mid-episode); the openpi fake
   then refuses the next ``refuse_next`` handshakes (down for a while, then back);
-- ``RawBody(body, status=200)``: a verbatim HTTP body / binary frame, e.g. one that is not JSON / msgpack.
+- ``RawBody(body, status=200)``: a verbatim HTTP body / binary frame, e.g. one that is not JSON / msgpack;
+- ``Trickle(byte_every_s)`` (OpenAI fake): a good answer sent one byte at a time.
 
 The openpi fake also refuses the next ``refuse_handshakes`` connection attempts with HTTP 503 (a server that is
 down and comes back), checks ``Authorization: Api-Key <key>`` when given one, and answers ``GET /healthz``.
@@ -47,6 +48,14 @@ class Slow(NamedTuple):
 class Fail(NamedTuple):
     status: int = 500
     text: str = "Traceback (most recent call last):\n  fake server error"
+    headers: tuple = ()  # OpenAI fake: extra response headers, e.g. (("Retry-After", "2"),)
+
+
+class Trickle(NamedTuple):
+    """OpenAI fake: a good answer whose body is sent one byte every ``byte_every_s`` seconds."""
+
+    byte_every_s: float
+    content: str | None = None
 
 
 class Hangup(NamedTuple):
@@ -320,6 +329,7 @@ class FakeOpenAIServer(_ServerThread):
                     return
                 if isinstance(step, Fail):
                     extra = {"retry-after-ms": str(fake.retry_after_ms)} if fake.retry_after_ms is not None else {}
+                    extra.update(dict(step.headers))
                     self._send_json(step.status, {"error": {"message": step.text, "type": "server_error",
                                                             "code": None, "param": None}}, extra)
                     return
@@ -327,6 +337,22 @@ class FakeOpenAIServer(_ServerThread):
                     self._send_json(step.status, step.body if isinstance(step.body, str) else step.body.decode())
                     return
                 content = step.content if step.content is not None else fake.responder(body)
+                if isinstance(step, Trickle):
+                    data = json.dumps(_chat_completion(content, str(body.get("model", "fake-vlm")))).encode()
+                    try:
+                        self.send_response(200)
+                        self.send_header("Content-Type", "application/json")
+                        self.send_header("Content-Length", str(len(data)))
+                        self.end_headers()
+                        self.wfile.flush()
+                        for i in range(len(data)):
+                            if fake._stopped.wait(step.byte_every_s):
+                                return
+                            self.wfile.write(data[i:i + 1])
+                            self.wfile.flush()
+                    except (BrokenPipeError, ConnectionResetError):
+                        self.close_connection = True
+                    return
                 self._send_json(200, _chat_completion(content, str(body.get("model", "fake-vlm"))))
 
         class Server(http.server.ThreadingHTTPServer):

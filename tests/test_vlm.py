@@ -175,6 +175,42 @@ def test_sdk_retries_honour_retry_after(key):
     assert res.success is True and res.attempts == 1 and len(srv.requests) == 2
 
 
+def test_retry_after_is_honoured_within_budget(key):
+    import time
+
+    # a 429 asking for 1 s: the next attempt waits at least that long (not the 0.01 s backoff), then succeeds
+    script = [fakes.Fail(429, "rate limited", (("Retry-After", "1"),)), fakes.Ok(fakes.judge_answer(True))]
+    with fakes.FakeOpenAIServer(script=script, lifetime_s=20) as srv:
+        t0 = time.monotonic()
+        res = _agent(srv).judge(_img(), _img(), "unstack")
+        waited = time.monotonic() - t0
+    assert res.success is True and res.attempts == 2 and waited >= 1.0
+    # asking for longer than retry_after_max_s ends the call at once: unjudged, the reason named
+    script = [fakes.Fail(429, "rate limited", (("Retry-After", "120"),)), fakes.Ok(fakes.judge_answer(True))]
+    with fakes.FakeOpenAIServer(script=script, lifetime_s=20) as srv:
+        res = _agent(srv, retry_after_max_s=5.0).judge(_img(), _img(), "unstack")
+    assert res.unjudged and res.attempts == 1 and "Retry-After 120 s exceeds" in res.error and len(srv.requests) == 1
+
+
+def test_timeout_is_wall_clock_for_a_trickled_body(key):
+    # one byte every 0.05 s: each read is quick (the SDK's per-read timeout never fires), the whole body ~10 s
+    with fakes.FakeOpenAIServer(script=[fakes.Trickle(0.05, fakes.judge_answer(True))], lifetime_s=30) as srv:
+        res = _agent(srv, timeout_s=0.5, max_retries=0).judge(_img(), _img(), "unstack")
+    assert res.unjudged and res.attempts == 1 and res.error == "timeout after 0.5 s"
+
+
+def test_schema_required_fields_are_required(key):
+    script = [fakes.Ok('{"success": true}'), fakes.Ok(fakes.judge_answer(True, "the cube is on the other"))]
+    with fakes.FakeOpenAIServer(script=script, lifetime_s=20) as srv:
+        res = _agent(srv).judge(_img(), _img(), "stack")
+    assert res.success is True and res.attempts == 2 and res.reason == "the cube is on the other"
+    with fakes.FakeOpenAIServer(script=[fakes.Ok('{"feasible_tasks": ["stack"]}')] * 3, lifetime_s=20) as srv:
+        with pytest.raises(vlm.NeedsHuman):
+            _agent(srv).select_feasible(_img())
+    with pytest.raises(vlm.AnswerError, match="required field.*reason"):
+        vlm.parse_judgement({"success": False})
+
+
 def test_client_errors_are_not_retried_and_hangups_are(key):
     with fakes.FakeOpenAIServer(script=[fakes.Fail(400, "bad request")], lifetime_s=20) as srv:
         res = _agent(srv).judge(_img(), _img(), "hang_mug")
@@ -234,13 +270,14 @@ def test_parse_helpers():
     for bad in (None, "", "[1]", "{'a': 1}"):
         with pytest.raises(vlm.AnswerError):
             vlm.parse_json_answer(bad)
-    mask, names, dropped = vlm.parse_selection({"feasible_tasks": ["TAKE THE MUG OFF THE MUG TREE", "stack", "stack"]})
+    mask, names, dropped = vlm.parse_selection({"reasoning": "", "feasible_tasks": [
+        "TAKE THE MUG OFF THE MUG TREE", "stack", "stack"]})
     assert names == ("stack", "unhang_mug") and dropped == () and mask.sum() == 2
     with pytest.raises(vlm.AnswerError, match="must be a list"):
-        vlm.parse_selection({"feasible_tasks": "stack"})
-    assert vlm.parse_judgement({"success": False}) == (False, "")
+        vlm.parse_selection({"reasoning": "", "feasible_tasks": "stack"})
+    assert vlm.parse_judgement({"success": False, "reason": ""}) == (False, "")
     with pytest.raises(vlm.AnswerError, match="boolean"):
-        vlm.parse_judgement({"success": 1})
+        vlm.parse_judgement({"success": 1, "reason": ""})
 
 
 def test_prompts_dir_missing_file(key, tmp_path):

@@ -13,9 +13,10 @@ Answers are asked for as strict JSON-schema structured output and validated here
   is a valid "nothing is feasible" (the caller should call a person);
 - judgement ``{"reason": str, "success": bool}``; ``success`` must be a JSON boolean.
 
-Attempts: ``1 + max_retries`` per call. A timeout, a lost connection, HTTP 408/409/429/5xx or an invalid answer
-(malformed JSON, wrong types, all names unknown) is retried after ``retry_backoff_s * 2**k``; other HTTP errors
-(400, 401, 404...) end the call at once. A call that ends without a valid answer:
+Attempts: ``1 + max_retries`` per call, each bounded by ``timeout_s`` of wall clock. A timeout, a lost connection,
+HTTP 408/409/429/5xx or an invalid answer (malformed JSON, wrong types, a required field missing, all names
+unknown) is retried after ``retry_backoff_s * 2**k``, or after the response's ``Retry-After`` when that is longer
+(one longer than ``retry_after_max_s`` ends the call); other HTTP errors (400, 401, 404...) end the call at once. A call that ends without a valid answer:
 
 - ``judge``: ``JudgeResult(success=None, valid=False)``: the episode is *unjudged*; keep it out of the reward and
   the curriculum, never count it as a failure;
@@ -56,10 +57,11 @@ class VLMConfig(NamedTuple):
     model: str  # the endpoint's model name
     base_url: str | None = None  # None: the SDK's default (OPENAI_BASE_URL or api.openai.com)
     api_key_env: str = "OPENAI_API_KEY"  # name of the environment variable holding the key
-    timeout_s: float = 30.0  # per attempt
+    timeout_s: float = 30.0  # per attempt, wall clock (a body trickled byte by byte is cut off too)
     max_retries: int = 2  # attempts after the first, for transient errors and invalid answers
     retry_backoff_s: float = 0.5  # sleep before retry k (0-based): retry_backoff_s * 2**k
     sdk_max_retries: int = 0  # the openai SDK's own HTTP retries inside one attempt (0: ours only)
+    retry_after_max_s: float = 30.0  # a Retry-After longer than this ends the call (unjudged) instead of waiting
     temperature: float | None = 0.0
     max_tokens: int | None = 512
     max_tokens_param: str = "max_tokens"  # or "max_completion_tokens" (OpenAI's reasoning models need it)
@@ -165,6 +167,9 @@ def parse_json_answer(content: str | None) -> dict:
 
 def parse_selection(obj: dict, tasks: Sequence[Task] = TASKS) -> tuple[np.ndarray, tuple[str, ...], tuple[str, ...]]:
     """(feasible mask, known short names, dropped names) from a parsed selection answer."""
+    _require(obj, selection_schema(tasks)["required"])
+    if not isinstance(obj["reasoning"], str):
+        raise AnswerError(f"'reasoning' must be a string, got {type(obj['reasoning']).__name__}")
     items = obj.get("feasible_tasks")
     if not isinstance(items, list):
         raise AnswerError(f"'feasible_tasks' must be a list, got {type(items).__name__}")
@@ -185,7 +190,14 @@ def parse_selection(obj: dict, tasks: Sequence[Task] = TASKS) -> tuple[np.ndarra
     return mask, tuple(t.name for t in tasks if mask[t.id]), tuple(dropped)
 
 
+def _require(obj: dict, fields) -> None:
+    missing = [f for f in fields if f not in obj]
+    if missing:
+        raise AnswerError(f"answer lacks the schema's required field(s) {missing}")
+
+
 def parse_judgement(obj: dict) -> tuple[bool, str]:
+    _require(obj, JUDGE_SCHEMA["required"])
     success = obj.get("success")
     if not isinstance(success, bool):
         raise AnswerError(f"'success' must be a JSON boolean, got {success!r}")
@@ -352,21 +364,31 @@ class VLMAgent:
         error: str | None = None
         parsed = None
         attempts = 0
+        wait_s = 0.0
         for attempt in range(cfg.max_retries + 1):
             if attempt:
-                time.sleep(cfg.retry_backoff_s * 2 ** (attempt - 1))
+                time.sleep(max(wait_s, cfg.retry_backoff_s * 2 ** (attempt - 1)))
             attempts += 1
             t0 = time.perf_counter()
             retry = True
+            wait_s = 0.0
             try:
-                resp = self.client.chat.completions.create(**kwargs)
-            except oa.APITimeoutError:
+                resp = _call_within(lambda: self.client.chat.completions.create(**kwargs), cfg.timeout_s)
+            except (oa.APITimeoutError, _WallClockTimeout):
                 error = f"timeout after {cfg.timeout_s:g} s"
             except oa.APIConnectionError as err:
                 error = f"connection error: {type(err.__cause__ or err).__name__}"
             except oa.APIStatusError as err:
                 error = f"HTTP {err.status_code}"
                 retry = err.status_code in _RETRYABLE_STATUS or err.status_code >= 500
+                after = _retry_after_s(err)
+                if after is not None and retry:
+                    if after > cfg.retry_after_max_s:
+                        error += f" (Retry-After {after:g} s exceeds retry_after_max_s {cfg.retry_after_max_s:g})"
+                        retry = False
+                    else:
+                        wait_s = after
+                        error += f" (Retry-After {after:g} s)"
             except (oa.APIError, ValueError) as err:  # e.g. a 200 whose body is not JSON (the SDK's JSONDecodeError)
                 error = f"bad response: {type(err).__name__}: {err}"
             else:
@@ -387,6 +409,53 @@ class VLMAgent:
         total = time.perf_counter() - t_call
         self.calls.append(CallRecord(kind, total, parsed is not None, attempts, error))
         return _Outcome(parsed, raw, attempts, total, tuple(lat), error)
+
+
+class _WallClockTimeout(TimeoutError):
+    pass
+
+
+def _call_within(fn, timeout_s: float):
+    """``fn()`` in a daemon thread, waited for at most ``timeout_s`` seconds of wall clock (the SDK's own timeout
+    bounds each read, not the whole response). A call cut off goes on in its thread until the SDK gives up."""
+    import threading
+
+    box: dict[str, Any] = {}
+
+    def run():
+        try:
+            box["value"] = fn()
+        except BaseException as err:  # noqa: BLE001 - handed to the caller
+            box["error"] = err
+
+    th = threading.Thread(target=run, name="findjax-vlm-call", daemon=True)
+    th.start()
+    th.join(timeout_s)
+    if th.is_alive():
+        raise _WallClockTimeout(f"no complete answer within {timeout_s:g} s")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def _retry_after_s(err: Any) -> float | None:
+    """Seconds asked for by a response's ``Retry-After`` (seconds or an HTTP date), or None."""
+    try:
+        value = err.response.headers.get("retry-after")
+    except AttributeError:
+        return None
+    if value is None:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    from email.utils import parsedate_to_datetime
+
+    try:
+        return max(0.0, parsedate_to_datetime(value).timestamp() - time.time())
+    except (TypeError, ValueError):
+        return None
 
 
 def _message_text(resp: Any) -> tuple[str | None, str | None]:
@@ -421,6 +490,8 @@ def _check_config(cfg: VLMConfig) -> None:
     if cfg.max_retries < 0 or cfg.sdk_max_retries < 0:
         raise ValueError(f"VLMConfig.max_retries / sdk_max_retries must be >= 0, got {cfg.max_retries}, "
                          f"{cfg.sdk_max_retries}")
+    if cfg.retry_after_max_s < 0:
+        raise ValueError(f"VLMConfig.retry_after_max_s must be >= 0, got {cfg.retry_after_max_s}")
     if cfg.retry_backoff_s < 0:
         raise ValueError(f"VLMConfig.retry_backoff_s must be >= 0, got {cfg.retry_backoff_s}")
     if cfg.image_format not in ("png", "jpeg"):
