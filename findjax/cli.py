@@ -204,10 +204,18 @@ def _cmd_robot(args) -> int:
         channel.start_stdin()
     print(robot_loop.COMMAND_HELP, flush=True)
     cfg = robot_loop.RobotLoopConfig(max_steps=args.max_steps, obs_mode=args.obs_mode, seed=args.seed,
-                                     auto_recover=args.auto_recover, record_images=not args.no_images)
-    summary = robot_loop.run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel,
-                                   seed=args.seed, async_config=AsyncConfig(max_ahead=args.max_ahead),
-                                   min_replay=args.min_replay)
+                                     auto_recover=args.auto_recover, record_images=not args.no_images,
+                                     checkpoint_every=args.checkpoint_every, policy_outage_s=args.policy_outage,
+                                     wait_for_person_s=args.wait_for_person)
+    try:
+        summary = robot_loop.run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel,
+                                       seed=args.seed, async_config=AsyncConfig(max_ahead=args.max_ahead),
+                                       min_replay=args.min_replay, resume=args.resume)
+    except FileExistsError as err:
+        raise SystemExit(f"findjax robot: {err}") from None
+    except (robot_loop.NeedsPerson, robot_loop.PolicyServerLost) as err:
+        step = robot_loop.NEXT_STEP[type(err).__name__]
+        raise SystemExit(f"findjax robot: {type(err).__name__}: {err}\n{step}") from None
     summary.pop("records", None)
     print(json.dumps(robot_loop._jsonable(summary), indent=1))
     return 130 if summary.get("interrupted") else 0
@@ -238,6 +246,15 @@ def _robot_args(p) -> None:
     p.add_argument("--no-stdin", action="store_true", help="do not read commands from stdin")
     p.add_argument("--seed", type=int, default=0, help="seed of the learner and the SimRobot")
     p.add_argument("--out", default="runs/robot", help="run folder")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with the run in --out from its checkpoints (--episodes counts the episodes in all)")
+    p.add_argument("--checkpoint-every", type=int, default=1,
+                   help="episodes between learner checkpoints (every episode's own state is always saved)")
+    p.add_argument("--policy-outage", type=float, default=300.0,
+                   help="seconds without an answer from the policy server before the run stops (checkpointed)")
+    p.add_argument("--wait-for-person", type=float, default=1800.0,
+                   help="seconds to wait for a person (resume after an intervention, pause, nothing feasible) "
+                        "before the run stops (checkpointed)")
 
 
 def _cmd_vlm_eval(args) -> int:

@@ -47,9 +47,10 @@ def key(monkeypatch):
 
 
 def _client(srv, **kw):
+    kw = dict(dict(timeout=2.0, max_retries=1, reconnect_attempts=2, backoff_initial_s=0.01, backoff_max_s=0.02),
+              **kw)
     return OpenPIClient(srv.uri, port=None, key_map=KEY_MAP, action_convention="ee_pose", open_loop_horizon=HORIZON,
-                        timeout=2.0, max_retries=1, reconnect_attempts=2, backoff_initial_s=0.01,
-                        backoff_max_s=0.02, **kw)
+                        **kw)
 
 
 def _agent(srv):
@@ -61,15 +62,17 @@ def _is_judge(body):
     return body.get("response_format", {}).get("json_schema", {}).get("name") == "success_judgement"
 
 
-def _run(tmp_path, vlm_script, policy_script=(), episodes=4, responder=None, channel=None, seed=0):
+def _run(tmp_path, vlm_script, policy_script=(), episodes=4, responder=None, channel=None, seed=0, resume=False,
+         config_kw=None, client_kw=None):
     robot = SimRobot(convention="ee_pose", image_size=IMG, seed=seed, home_steps=5)
     cfg = RL.RobotLoopConfig(max_steps=STEPS, obs_mode="proprio", reconnect_backoff_s=0.01,
-                             reconnect_backoff_max_s=0.02, policy_outage_s=20.0, seed=seed)
+                             reconnect_backoff_max_s=0.02, policy_outage_s=20.0, seed=seed)._replace(
+                                 **(config_kw or {}))
     with fakes.FakeOpenPIServer(ee_policy, script=list(policy_script), lifetime_s=120) as pol, \
             fakes.FakeOpenAIServer(responder, script=list(vlm_script), lifetime_s=120) as vlm:
-        summary = RL.run_robot(robot, _agent(vlm), _client(pol), tmp_path / "run", episodes, config=cfg,
-                               learner_cfg=LCFG, hparams=HP, async_config=AsyncConfig(max_ahead=2000),
-                               channel=channel, capacity=256, min_replay=8, seed=seed)
+        summary = RL.run_robot(robot, _agent(vlm), _client(pol, **(client_kw or {})), tmp_path / "run", episodes,
+                               config=cfg, learner_cfg=LCFG, hparams=HP, async_config=AsyncConfig(max_ahead=2000),
+                               channel=channel, capacity=256, min_replay=8, seed=seed, resume=resume)
         requests = list(pol.requests)
     return summary, robot, requests
 

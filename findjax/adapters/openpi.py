@@ -223,6 +223,9 @@ class OpenPIClient:
         self.n_requests = 0
         self.n_connects = 0
         self.last_latency_s: float | None = None
+        self.last_retries = 0  # re-sends the last successful request needed
+        self.last_retry_s = 0.0  # and how long its answer was late because of them
+        self.last_retry_errors: list[str] = []
 
     def __repr__(self) -> str:
         auth = "with api key" if self._api_key else "no api key"
@@ -326,7 +329,12 @@ class OpenPIClient:
 
         payload = self._packer.pack(dict(request))
         last: BaseException | None = None
+        t_first = time.perf_counter()
+        self.last_retries, self.last_retry_s, self.last_retry_errors = 0, 0.0, []
         for attempt in range(self.max_retries + 1):
+            if attempt:
+                self.last_retries = attempt
+                self.last_retry_errors.append(f"{type(last).__name__}: {last}"[:300])
             conn = self._ensure_connected()
             t0 = time.perf_counter()
             try:
@@ -358,6 +366,8 @@ class OpenPIClient:
                 raise PolicyProtocolError(f"reply is a {type(out).__name__}, expected a dict")
             self.n_requests += 1
             self.last_latency_s = time.perf_counter() - t0
+            if attempt:  # an outage absorbed by the re-sends / reconnects: how long the answer was late
+                self.last_retry_s = t0 - t_first
             return out
         assert last is not None
         raise last

@@ -843,12 +843,14 @@ class DatasetWriter:
             self._closed = True
 
     @classmethod
-    def resume(cls, root: str | os.PathLike, *, durable: bool = True, allow_nan: bool = False) -> "DatasetWriter":
+    def resume(cls, root: str | os.PathLike, *, durable: bool = True, allow_nan: bool = False,
+               episodes: int | None = None) -> "DatasetWriter":
         """Reopen an existing dataset to append episodes (after a crash or a finished session).
 
         Repairs an interrupted commit: data rows, episode rows and tasks beyond ``info.json``'s totals are dropped,
-        orphaned files and leftover temporary files are removed, stats are recomputed. New episodes go to a new
-        data file, as LeRobot does when it resumes recording.
+        orphaned files and leftover temporary files are removed, stats are recomputed. ``episodes``: keep only the
+        first ``episodes`` committed episodes (a caller whose own record stops there); more than the dataset holds
+        is an error. New episodes go to a new data file, as LeRobot does when it resumes recording.
         """
         pa, _ = _arrow()
         root = Path(root)
@@ -863,13 +865,24 @@ class DatasetWriter:
         for p in list(root.rglob(".*.tmp-*")):
             p.unlink()
         n = info["total_episodes"]
+        if episodes is not None and not 0 <= int(episodes) <= n:
+            raise LeRobotFormatError(f"cannot keep {episodes} episodes: the dataset holds {n}", file=INFO_PATH,
+                                     field="total_episodes")
         tasks = read_tasks(root, info) if info["total_tasks"] > 0 else []
+        rows = _read_episode_rows(root, info, with_stats=True) if n > 0 else []
+        truncated = episodes is not None and int(episodes) < n
+        if truncated:
+            n = int(episodes)
+            rows = rows[:n]
+            ids = {s: i for i, s in enumerate(tasks)}  # task indices are given in order of first use: keep a prefix
+            tasks = tasks[:max((ids[s] + 1 for r in rows for s in r["tasks"]), default=0)]
+            if not tasks:
+                (root / TASKS_PATH).unlink(missing_ok=True)
         w._tasks = {s: i for i, s in enumerate(tasks)}
         w._committed_tasks = len(tasks)
-        rows = _read_episode_rows(root, info, with_stats=True) if n > 0 else []
         w._rows = rows
         w._total_frames = int(rows[-1]["dataset_to_index"]) if rows else 0
-        if w._total_frames != info["total_frames"]:
+        if not truncated and w._total_frames != info["total_frames"]:
             raise LeRobotFormatError(f"total_frames is {info['total_frames']} but the episodes sum to "
                                      f"{w._total_frames}", file=INFO_PATH, field="total_frames")
         numeric = [k for k, ft in feats.items() if _is_numeric(ft["dtype"])]

@@ -205,7 +205,8 @@ class AsyncLoop:
     """Collector + learner threads around an environment side and a :class:`LearnerSide` (see the module doc)."""
 
     def __init__(self, env: EnvironmentSide, learner: LearnerSide, config: AsyncConfig = AsyncConfig(),
-                 on_episode: Callable[[dict], None] | None = None):
+                 on_episode: Callable[[dict], None] | None = None,
+                 after_episode: Callable[["AsyncLoop", Sequence[dict]], None] | None = None):
         if config.max_ahead < 0 or config.steps_per_update < 1 or config.publish_every < 1:
             raise ValueError(f"AsyncConfig: max_ahead >= 0, steps_per_update >= 1, publish_every >= 1; got {config}")
         self.env, self.learner, self.config = env, learner, config
@@ -225,6 +226,8 @@ class AsyncLoop:
         self.pauses = 0
         self._targets: dict[str, int | None] = {}
         self._threads: list[threading.Thread] = []
+        self.learner_lock = threading.Lock()  # held by the learner thread around each insert / update / publish
+        self.after_episode = after_episode
 
     # -- helpers --------------------------------------------------------------------------------------------------
     @property
@@ -269,6 +272,8 @@ class AsyncLoop:
                     self.episodes.append(rec)
                     if self.on_episode is not None:
                         self.on_episode(rec)
+                if records and self.after_episode is not None:
+                    self.after_episode(self, records)
                 if self._target_reached():
                     break
                 # the pause rule: at the end of an episode, wait while more than max_ahead steps ahead
@@ -312,28 +317,56 @@ class AsyncLoop:
             while not self.stop_event.is_set():
                 draining = self._collector_done.is_set()
                 if not L.ready() or draining:
-                    rows = self._take(None, wait=not draining)
+                    if not draining and self.transitions.empty():
+                        time.sleep(cfg.poll_s)
+                        continue
+                    with self.learner_lock:
+                        rows = self._take(None, wait=False)
                     if draining and not rows and self.transitions.empty():
                         break  # the collector is done and everything it collected is in the replay
                     if not L.ready():
                         continue
                 else:
-                    self._take(cfg.steps_per_update, wait=False)
+                    with self.learner_lock:
+                        self._take(cfg.steps_per_update, wait=False)
                 if max_updates is not None and L.updates >= max_updates:
                     self._finished.set()
                     if self._collector_done.is_set():
                         break
                     time.sleep(cfg.poll_s)
                     continue
-                L.update()
-                since_publish += 1
-                if since_publish >= cfg.publish_every:
-                    self.params_queue.put(L.params())
-                    since_publish = 0
+                with self.learner_lock:
+                    L.update()
+                    since_publish += 1
+                    if since_publish >= cfg.publish_every:
+                        self.params_queue.put(L.params())
+                        since_publish = 0
         except BaseException as err:  # noqa: BLE001 - surfaced in the main thread by run()
             self._fail("learner", err)
         finally:
             self._finished.set()
+
+    # -- checkpoints ----------------------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """A consistent view for a checkpoint: the learner's state, replay and key, its counters, and every
+        transition collected but not yet in the replay (in order). The arrays are immutable device arrays: the
+        learner goes on while they are written. Call between episodes (from the collector or after the run)."""
+        L = self.learner
+        with self.learner_lock:
+            with self.transitions.mutex:
+                pending = [tr for _, tr in self.transitions.queue]
+            return {"state": L.state, "replay": L.online, "key": L._key, "updates": L.updates,
+                    "inserted": L.inserted, "pending": pending}
+
+    def preload(self, rows: Sequence[R.Transition]) -> None:
+        """Queue transitions collected before this loop started (a resumed run's), ahead of any new ones."""
+        for tr in rows:
+            self._emit(tr)
+
+    def drain(self) -> int:
+        """After :meth:`run`: insert every transition still queued into the replay (no updates); returns how many."""
+        with self.learner_lock:
+            return len(self._take(None, wait=False))
 
     # -- driver ---------------------------------------------------------------------------------------------------
     def run(self, episodes: int | None = None, env_steps: int | None = None, updates: int | None = None,

@@ -187,13 +187,22 @@ class RobotLoopConfig(NamedTuple):
     reconnect_backoff_max_s: float = 8.0
     auto_recover: bool = False  # SimRobot only: no feasible task -> re-lay out the scene itself (category 1)
     sim_recover_on_intervention: bool = True  # SimRobot: an intervention command re-lays out the scene
-    wait_for_person_s: float | None = None  # None: wait as long as it takes; else give up (NeedsPerson)
+    wait_for_person_s: float = 1800.0  # a person who does not answer within this: stop cleanly (NeedsPerson)
+    checkpoint_every: int = 1  # episodes between learner checkpoints (episode files: every episode)
     fps: int | None = None  # dataset fps; None: from the robot's control period (SimRobot) or 15 (DROID)
     seed: int = 0
 
 
 class NeedsPerson(RuntimeError):
     """The loop waited ``wait_for_person_s`` for a person who did not come."""
+
+
+NEXT_STEP = {
+    "PolicyServerLost": "the robot is held still and the run is checkpointed: bring the policy server back, then "
+                        "run the same command with --resume",
+    "NeedsPerson": "the robot is held still and the run is checkpointed: fix the scene, then run the same command "
+                   "with --resume",
+}
 
 
 def robot_learner_config(obs_mode: str = "image", convention: str = "ee_pose", image_size=(64, 64),
@@ -224,6 +233,16 @@ def _features(obs, mode: str, size) -> tuple[np.ndarray, np.ndarray]:
             img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
         views.append(img)
     return np.stack(views).astype(np.uint8), state
+
+
+def _repair_jsonl(path: Path) -> None:
+    """Cut a JSON-lines file back to its last complete line (a write cut off by a kill)."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
 
 
 def _png(path: Path, img: np.ndarray) -> None:
@@ -267,7 +286,8 @@ class RobotEnvSide:
 
     def __init__(self, robot, agent, client, learner_cfg: LearnerConfig, hparams, out: str | os.PathLike, *,
                  config: RobotLoopConfig = RobotLoopConfig(), channel: InterventionChannel | None = None,
-                 limits: SafetyLimits | None = None, curriculum: C.CurriculumState | None = None):
+                 limits: SafetyLimits | None = None, curriculum: C.CurriculumState | None = None,
+                 resume: dict | None = None, checkpoints=None):
         from findjax.robot.sim_robot import SimRobot
         from findjax.io.lerobot import DatasetWriter
         from findjax.policy.residual import make_residual_policy
@@ -277,6 +297,9 @@ class RobotEnvSide:
             raise ValueError(f"RobotLoopConfig.obs_mode must be one of {OBS_MODES}, got {config.obs_mode!r}")
         if config.max_steps < 1:
             raise ValueError(f"RobotLoopConfig.max_steps must be >= 1, got {config.max_steps}")
+        if not config.wait_for_person_s > 0 or not config.policy_outage_s > 0:
+            raise ValueError(f"RobotLoopConfig.wait_for_person_s and policy_outage_s must be > 0 (every wait is "
+                             f"bounded), got {config.wait_for_person_s}, {config.policy_outage_s}")
         self.cfg = config
         self.robot = robot
         self.is_sim = isinstance(robot, SimRobot)
@@ -288,16 +311,29 @@ class RobotEnvSide:
         self.out = Path(out)
         (self.out / "images").mkdir(parents=True, exist_ok=True)
         self.audit_path = self.out / "audit.jsonl"
+        if resume is not None:
+            _repair_jsonl(self.audit_path)
         self._audit = open(self.audit_path, "a", encoding="utf-8")
         fps = config.fps or (int(round(1.0 / robot.ctrl_dt)) if hasattr(robot, "ctrl_dt") else 15)
-        self.writer = DatasetWriter(self.out / "dataset", fps=fps, robot_type="franka_panda_sim" if self.is_sim
-                                    else "franka_panda")
+        root = self.out / "dataset"
         self.curriculum = C.init(1, config.window) if curriculum is None else curriculum
         self.records: list[dict] = []
         self.paused = False
         self._rng = np.random.default_rng(config.seed)
         self._key = jax.random.PRNGKey(config.seed + 1)
         self._relayouts = 0
+        self.checkpoints = checkpoints
+        self.last_transitions: list[R.Transition] = []
+        self._unanswered_since: float | None = None  # first policy failure not yet followed by an answer
+        self.quit_requested = False
+        if resume is None:
+            if root.exists() and any(root.iterdir()):
+                raise FileExistsError(f"{self.out} already holds a robot run: pass --resume (resume=...) to go on "
+                                      "with it, or choose another run folder")
+            self.writer = DatasetWriter(root, fps=fps, robot_type="franka_panda_sim" if self.is_sim
+                                        else "franka_panda")
+        else:
+            self._restore(resume, root, fps)
         rpol = make_residual_policy(make_learner(learner_cfg))
         explore = bool(config.explore)
 
@@ -306,6 +342,48 @@ class RobotEnvSide:
             return a[0], info.accepted[0]
 
         self._act = jax.jit(act)
+
+    # -- checkpoints ------------------------------------------------------------------------------------------
+    def _restore(self, resume: dict, root: Path, fps: int) -> None:
+        from findjax.io.lerobot import INFO_PATH, DatasetWriter
+
+        env, meta = resume.get("env"), resume.get("meta") or {}
+        keep = int(meta.get("dataset_episodes", 0))
+        if (root / INFO_PATH).is_file():
+            self.writer = DatasetWriter.resume(root, episodes=keep)
+        else:
+            if keep:
+                raise FileNotFoundError(f"{root}: the checkpoint counts {keep} dataset episodes but the dataset "
+                                        "has no meta/info.json")
+            self.writer = DatasetWriter(root, fps=fps, robot_type="franka_panda_sim" if self.is_sim
+                                        else "franka_panda", overwrite=True)
+        if env is not None:
+            self.curriculum = C.CurriculumState(*(jnp.asarray(x) for x in env["curriculum"]))
+            self._key = jnp.asarray(env["key"], jnp.uint32)
+            self.records = [dict(r) for r in meta["records"]]
+            self._rng.bit_generator.state = meta["rng_state"]
+            self._relayouts = int(meta.get("relayouts", 0))
+            if self.is_sim and env.get("sim_qpos") is not None:
+                self.robot.reset(object_qpos=np.asarray(env["sim_qpos"])[9:])
+        self._log({"type": "resume", "time": time.time(), "episodes": len(self.records),
+                   "dataset_episodes": keep, "learner_episode": resume.get("learner_episode"),
+                   "requeued_transitions": len(resume.get("requeue", ()))})
+        self.write_stats()
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """(arrays, JSON meta) of this side's state after its last finished episode."""
+        tree = {"curriculum": tuple(self.curriculum), "key": self._key,
+                "sim_qpos": np.asarray(self.robot.qpos) if self.is_sim else None}
+        meta = {"records": _jsonable(self.records), "rng_state": self._rng.bit_generator.state,
+                "relayouts": self._relayouts, "dataset_episodes": self.writer.num_episodes}
+        return tree, meta
+
+    def save_checkpoint(self) -> None:
+        """The episode file of the last finished episode (``findjax.robot.checkpoint``)."""
+        if self.checkpoints is None or not self.records:
+            return
+        tree, meta = self.checkpoint_state()
+        self.checkpoints.save_episode(len(self.records) - 1, tree, self.last_transitions, meta)
 
     # -- logging ----------------------------------------------------------------------------------------------
     def _log(self, entry: dict) -> None:
@@ -335,8 +413,8 @@ class RobotEnvSide:
         return path
 
     # -- the person -------------------------------------------------------------------------------------------
-    def _intervene(self, cmd: Command, stop: threading.Event) -> None:
-        """Record an intervention after the last finished episode; hold the robot until the scene is fixed."""
+    def _record_intervention(self, cmd: Command) -> None:
+        """An intervention against the last finished episode: audit line, Table-1 arrays, episode file."""
         self.robot.stop()
         target = self.records[-1] if self.records else None
         if target is not None and not target["intervention"]:
@@ -345,6 +423,23 @@ class RobotEnvSide:
                    target["episode"], "category": int(cmd.category), "category_name": ROBOT_CATEGORIES[cmd.category],
                    "note": cmd.note})
         self.write_stats()
+        self.save_checkpoint()
+
+    def finish(self) -> None:
+        """After the last episode: the commands still pending are recorded (interventions reach the audit and
+        Table 1; nothing waits for a person any more)."""
+        while True:
+            cmd = self.channel.get()
+            if cmd is None:
+                return
+            if cmd.kind == "intervene":
+                self._record_intervention(cmd)
+            else:
+                self._log({"type": cmd.kind, "time": cmd.time, "after_run": True})
+
+    def _intervene(self, cmd: Command, stop: threading.Event) -> None:
+        """Record an intervention after the last finished episode; hold the robot until the scene is fixed."""
+        self._record_intervention(cmd)
         if self.is_sim and self.cfg.sim_recover_on_intervention:
             self._relayouts += 1
             self.robot.relayout(self.cfg.seed * 100_003 + self._relayouts)
@@ -355,13 +450,17 @@ class RobotEnvSide:
     def _wait_for(self, kind: str, stop: threading.Event, why: str = "") -> Command | None:
         t0 = time.monotonic()
         while not stop.is_set():
-            if self.cfg.wait_for_person_s is not None and time.monotonic() - t0 > self.cfg.wait_for_person_s:
-                raise NeedsPerson(f"waited {self.cfg.wait_for_person_s:g} s for a person ({why or kind})")
+            if time.monotonic() - t0 > self.cfg.wait_for_person_s:
+                self.robot.stop()
+                msg = f"waited {self.cfg.wait_for_person_s:g} s for a person ({why or kind})"
+                self._log({"type": "gave_up", "time": time.time(), "why": msg, "next": NEXT_STEP["NeedsPerson"]})
+                raise NeedsPerson(msg)
             cmd = self.channel.get(timeout=0.05)
             if cmd is None:
                 continue
             if cmd.kind == "quit":
                 self._log({"type": "quit", "time": cmd.time})
+                self.quit_requested = True
                 stop.set()
                 return cmd
             if cmd.kind == "intervene":
@@ -380,6 +479,7 @@ class RobotEnvSide:
                 break
             if cmd.kind == "quit":
                 self._log({"type": "quit", "time": cmd.time})
+                self.quit_requested = True
                 stop.set()
             elif cmd.kind == "intervene":
                 self._intervene(cmd, stop)
@@ -402,11 +502,19 @@ class RobotEnvSide:
         """Hold still and reconnect with backoff; returns the outage's length. Raises after policy_outage_s."""
         self.robot.stop()
         t0 = time.monotonic()
+        if self._unanswered_since is None:
+            self._unanswered_since = t0
         delay = self.cfg.reconnect_backoff_s
-        self._log({"type": "policy_lost", "time": time.time(), "error": f"{type(err).__name__}: {err}"})
+        self._log({"type": "policy_lost", "time": time.time(), "error": f"{type(err).__name__}: {err}",
+                   "unanswered_s": t0 - self._unanswered_since})
         while not stop.is_set():
-            if time.monotonic() - t0 > self.cfg.policy_outage_s:
-                raise PolicyServerLost(f"no policy server for {self.cfg.policy_outage_s:g} s: {err}") from err
+            # the bound counts from the first failure without an answer since: a server that accepts the
+            # connection and never answers is an outage too
+            if time.monotonic() - self._unanswered_since > self.cfg.policy_outage_s:
+                msg = f"no answer from the policy server for {self.cfg.policy_outage_s:g} s: {err}"
+                self._log({"type": "gave_up", "time": time.time(), "why": msg,
+                           "next": NEXT_STEP["PolicyServerLost"]})
+                raise PolicyServerLost(msg) from err
             if stop.wait(delay):
                 break
             try:
@@ -454,6 +562,14 @@ class RobotEnvSide:
             query = self.policy.needs_query(instruction)
             try:
                 a_base = self.policy(obs, instruction)
+                if query:
+                    self._unanswered_since = None
+                    if self.client.last_retries:  # an outage the client absorbed: audited with its length
+                        outages += 1
+                        outage_s += self.client.last_retry_s
+                        self._log({"type": "policy_retried", "time": time.time(), "episode": ep,
+                                   "outage_s": self.client.last_retry_s, "retries": self.client.last_retries,
+                                   "errors": list(self.client.last_retry_errors)})
             except PolicyServerLost as err:
                 outages += 1
                 outage_s += self._reconnect(stop, err)
@@ -498,16 +614,19 @@ class RobotEnvSide:
 
         # transitions to the learner (judged episodes only), in order
         n = len(frames)
+        sent: list[R.Transition] = []
         if judged and n:
             xf, pf = _features(final, cfg.obs_mode, cfg.obs_image_size)
             for i, f in enumerate(frames):
                 last = i == n - 1
                 nxt = frames[i + 1] if not last else None
-                emit(R.Transition(
+                tr = R.Transition(
                     obs=f["x"], proprio=f["proprio"], task=np.int32(task), base_action=f["a_base"],
                     action=f["action"], reward=np.float32(success and last), done=np.float32(last),
                     next_obs=xf if last else nxt["x"], next_proprio=pf if last else nxt["proprio"],
-                    next_base_action=f["a_base"] if last else nxt["a_base"]))
+                    next_base_action=f["a_base"] if last else nxt["a_base"])
+                sent.append(tr)
+                emit(tr)
 
         pre_path, post_path = self.out / "images" / f"ep{ep:06d}_pre.png", self.out / "images" / f"ep{ep:06d}_post.png"
         _png(pre_path, pre)
@@ -550,6 +669,8 @@ class RobotEnvSide:
             "curriculum_success_rate": np.asarray(C.success_rate(p))[0].round(4).tolist(),
         })
         self.write_stats()
+        self.last_transitions = sent
+        self.save_checkpoint()
         return [dict(rec)]
 
     def safe_stop(self) -> None:
@@ -574,10 +695,14 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
               config: RobotLoopConfig = RobotLoopConfig(), learner_cfg: LearnerConfig | None = None,
               hparams=None, async_config=None, channel: InterventionChannel | None = None,
               capacity: int = 100_000, min_replay: int | None = None, seed: int = 0,
-              limits: SafetyLimits | None = None) -> dict:
-    """Run ``episodes`` episodes through the async collector/learner loop; returns a summary (also written to
-    ``out/summary.json``). Ctrl-C stops safely and returns ``interrupted: true``."""
+              limits: SafetyLimits | None = None, resume: bool = False) -> dict:
+    """Run the robot loop until ``episodes`` episodes (in all: a resumed run counts those it already has) through
+    the async collector/learner loop; returns a summary (also written to ``out/summary.json``). Ctrl-C or ``q``
+    stops safely and returns ``interrupted: true`` / ``quit: true``. Every finished episode and every stop
+    (clean or not) is checkpointed under ``out/checkpoints`` (``findjax.robot.checkpoint``); ``resume=True``
+    goes on from there."""
     from findjax.rl.config import default_hparams
+    from findjax.robot.checkpoint import RobotCheckpoints
     from findjax.robot.learner import AsyncConfig, AsyncLoop, LearnerSide
 
     out = Path(out)
@@ -586,12 +711,31 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
     learner_cfg = learner_cfg or robot_learner_config(config.obs_mode, convention, config.obs_image_size)
     hparams = default_hparams(learner_cfg) if hparams is None else hparams
     learner = LearnerSide(learner_cfg, hparams, capacity=capacity, min_replay=min_replay, seed=seed)
+    ckpt = RobotCheckpoints(out, every=config.checkpoint_every)
+    restored = None
+    if resume:
+        restored = ckpt.load(learner) or {"env": None, "meta": {}, "requeue": [], "learner_episode": -1}
+        if not (out / "dataset").exists() and not ckpt.exists():
+            log.warning("--resume: %s holds no run yet; starting one", out)
+    elif ckpt.exists():
+        raise FileExistsError(f"{out} already holds a robot run: pass --resume to go on with it, or choose another "
+                              "run folder")
     env = RobotEnvSide(robot, agent, client, learner_cfg, hparams, out, config=config, channel=channel,
-                       limits=limits)
-    loop = AsyncLoop(env, learner, async_config or AsyncConfig())
+                       limits=limits, resume=restored, checkpoints=ckpt)
+    done = len(env.records)
+
+    def after_episode(loop, records) -> None:
+        k = len(env.records) - 1
+        if (k + 1) % config.checkpoint_every == 0:
+            ckpt.save_learner(k, loop.snapshot())
+
+    loop = AsyncLoop(env, learner, async_config or AsyncConfig(), after_episode=after_episode)
+    if restored is not None:
+        loop.preload(restored["requeue"])
     interrupted, error = False, None
+    remaining = max(0, int(episodes) - done)
     try:
-        summary = loop.run(episodes=episodes)
+        summary = loop.run(episodes=remaining) if remaining else loop.summary(0.0)
     except KeyboardInterrupt:
         interrupted = True
         summary = loop.summary()
@@ -601,10 +745,24 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
         summary = loop.summary()
     finally:
         env.safe_stop()
+        kept = 0
+        try:
+            env.finish()
+            kept = loop.drain()  # a stop before the learner drained: every collected transition into the replay
+            env.save_checkpoint()
+            ckpt.save_learner(len(env.records) - 1, loop.snapshot())
+        except Exception as err:  # noqa: BLE001 - the run's own error (if any) matters more
+            log.error("final checkpoint failed: %s: %s", type(err).__name__, err)
+            if error is None:
+                error = err
         env.close()
-    summary.update(interrupted=interrupted, error=None if error is None else f"{type(error).__name__}: {error}",
+    summary.update(interrupted=interrupted, quit=env.quit_requested, error=None if error is None else f"{type(error).__name__}: {error}",
+                   next_step=None if error is None else NEXT_STEP.get(type(error).__name__),
                    records=env.records, out=str(out), audit=str(env.audit_path), dataset=str(out / "dataset"),
-                   stats=str(out / "episodes.npz"),
+                   stats=str(out / "episodes.npz"), resumed_from=None if restored is None else done,
+                   requeued=0 if restored is None else len(restored["requeue"]), drained_at_stop=kept,
+                   replay_size=learner.replay_size, updates=learner.updates,
+                   checkpoint=str(ckpt.dir),
                    curriculum_success_rate=np.asarray(C.success_rate(env.curriculum))[0].tolist(),
                    curriculum_total=np.asarray(env.curriculum.total)[0].tolist())
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
