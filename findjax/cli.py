@@ -175,10 +175,26 @@ def _cmd_robot(args) -> int:
     from findjax.robot.learner import AsyncConfig
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    local = None
+    if args.local_servers and not args.sim:
+        raise SystemExit("findjax robot: --local-servers needs --sim (the stand-ins read the simulator)")
+    if args.local_servers:
+        args.convention = "ee_pose"  # the base-policy stand-in commands end-effector poses
+    elif not args.vlm_model:
+        raise SystemExit("findjax robot: --vlm-model is required (or --sim --local-servers)")
     if args.sim:
         from findjax.robot.sim_robot import SimRobot
 
         robot = SimRobot(convention=args.convention, seed=args.seed, image_size=(args.image_size, args.image_size))
+        if args.local_servers:
+            from findjax.robot.local_servers import start_local_servers
+
+            local = start_local_servers(robot, seed=args.seed)
+            args.policy_url, args.vlm_base_url = local[0].uri, local[1].base_url
+            args.vlm_model = args.vlm_model or local[1].model
+            os.environ.setdefault(args.vlm_api_key_env, "local")  # the stand-in takes any key
+            print(f"local stand-ins: pi0.5 = the base policy at {args.policy_url}, VLM = the oracle at "
+                  f"{args.vlm_base_url}", flush=True)
     elif args.franky_ip:
         from findjax.adapters.robot import FrankyRobot, opencv_camera
 
@@ -216,6 +232,9 @@ def _cmd_robot(args) -> int:
     except (robot_loop.NeedsPerson, robot_loop.PolicyServerLost) as err:
         step = robot_loop.NEXT_STEP[type(err).__name__]
         raise SystemExit(f"findjax robot: {type(err).__name__}: {err}\n{step}") from None
+    finally:
+        for srv in local or ():
+            srv.close()
     summary.pop("records", None)
     print(json.dumps(robot_loop._jsonable(summary), indent=1))
     return 130 if summary.get("interrupted") else 0
@@ -225,8 +244,13 @@ def _robot_args(p) -> None:
     p.add_argument("--policy-url", default="ws://127.0.0.1:8000", help="openpi policy server (ws://host:port)")
     p.add_argument("--policy-api-key-env", default="OPENPI_API_KEY", help="env var with the server's key, if any")
     p.add_argument("--vlm-base-url", default=None, help="OpenAI-compatible endpoint (default: the SDK's)")
-    p.add_argument("--vlm-model", required=True, help="the VLM's model name at that endpoint")
+    p.add_argument("--vlm-model", default=None, help="the VLM's model name at that endpoint (required unless "
+                                                     "--local-servers)")
     p.add_argument("--vlm-api-key-env", default="OPENAI_API_KEY", help="env var with the VLM endpoint's key")
+    p.add_argument("--local-servers", action="store_true",
+                   help="--sim: start local stand-ins on 127.0.0.1 (pi0.5 = findjax's base policy over openpi's "
+                        "protocol, VLM = the oracle judge behind an OpenAI-compatible API) instead of "
+                        "--policy-url / --vlm-base-url; implies --convention ee_pose")
     p.add_argument("--vlm-timeout", type=float, default=30.0, help="seconds per VLM request")
     p.add_argument("--sim", action="store_true", help="run on a SimRobot (one simulated workspace)")
     p.add_argument("--franky-ip", default=None, help="a Franka through franky-control (untested example)")
