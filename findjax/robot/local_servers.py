@@ -64,6 +64,8 @@ class LocalPolicyServer:
 
         self._reset, self._plan = reset, jax.jit(plan)
         self._key = jax.random.PRNGKey(seed)
+        z0 = jax.numpy.asarray(robot.scene_state(), jax.numpy.float32)  # compile now, not in the first request
+        self._plan(self._reset(self._key, jax.numpy.int32(0), z0), z0, self._key)
         self._state = None
         self._episode = (None, -1)  # (prompt, robot.n_home) the expert was started for
         self._lock = threading.Lock()
@@ -141,6 +143,8 @@ class LocalVLMServer:
         self.robot, self.model = robot, model
         self._feasible = jax.jit(feasibility)
         self._judge = jax.jit(judge)
+        z0 = jax.numpy.asarray(robot.scene_state(), jax.numpy.float32)  # compile now, not in the first request
+        self._feasible(z0), self._judge(z0, z0, jax.numpy.int32(0))
         self._z_pre = None
         self._lock = threading.Lock()
         self.requests = 0
