@@ -461,3 +461,100 @@ def test_reads_variable_length_list_columns(tmp_path):
     pq.write_table(t.set_column(i, "action", ragged), p)
     with pytest.raises(L.LeRobotFormatError, match=r"row 1 has 1 values.*\[2\].*field 'action'"):
         L.read_dataset(tmp_path / "d")
+
+
+def _rewrite_image_column(root, key, frames_bytes, info_update):
+    p = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    i = t.column_names.index(key)
+    col = pa.array([{"bytes": b, "path": f"frame-{k:06d}.tiff"} for k, b in enumerate(frames_bytes)],
+                   t.schema.field(key).type)
+    pq.write_table(t.set_column(i, key, col), p)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"][key].update(info_update)
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_depth_maps_read_with_their_dtype_and_values(tmp_path, dtype):
+    import cv2
+
+    rng = np.random.default_rng(4)
+    t = 3
+    ep = {"action": rng.normal(size=(t, 2)).astype(np.float32),
+          "observation.images.depth": np.zeros((t, 4, 5, 1), np.uint8)}
+    root = tmp_path / "d"
+    L.write_dataset(root, [ep], ["t"], 5)
+    depth = (rng.uniform(0, 3.0, (t, 4, 5)) * (1000 if dtype == np.uint16 else 1)).astype(dtype)
+    if dtype == np.uint16:
+        depth[0, 0, 0] = 60000  # far beyond uint8: a reader that wraps mod 256 or truncates is caught
+    blobs = [cv2.imencode(".tiff", d)[1].tobytes() for d in depth]
+    _rewrite_image_column(root, "observation.images.depth", blobs, {"info": {"is_depth_map": True}})
+    _, back = L.read_dataset(root)
+    got = back[0]["observation.images.depth"]
+    assert got.dtype == dtype and got.shape == (t, 4, 5, 1)
+    np.testing.assert_array_equal(got[..., 0], depth)
+    # a depth map whose frames change dtype is refused, naming the frame
+    blobs[1] = cv2.imencode(".png", np.zeros((4, 5), np.uint8))[1].tobytes()
+    _rewrite_image_column(root, "observation.images.depth", blobs, {})
+    with pytest.raises(L.LeRobotFormatError, match="frame 1: image of dtype uint8 after frames of"):
+        L.read_dataset(root)
+
+
+def test_language_columns_read_or_refused_by_name(tmp_path):
+    ep = {"action": np.zeros((2, 2), np.float32)}
+    root = tmp_path / "d"
+    L.write_dataset(root, [ep], ["t"], 5)
+    p = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(p)
+    pq.write_table(t.append_column("language.instruction", pa.array(["open it", "now close it"])), p)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["language.instruction"] = {"dtype": "language", "shape": [1], "names": None}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    _, back = L.read_dataset(root)
+    assert list(back[0]["language.instruction"]) == ["open it", "now close it"]
+    t = pq.read_table(p)
+    i = t.column_names.index("language.instruction")
+    pq.write_table(t.set_column(i, "language.instruction", pa.array([[1, 2], [3]])), p)
+    with pytest.raises(L.LeRobotFormatError, match=r"language feature stored as list<.*int64>.*language\.instr"):
+        L.read_dataset(root)
+    with pytest.raises(L.LeRobotFormatError, match="'language' features are read, not written"):
+        L.DatasetWriter(tmp_path / "w", 5, {"language.x": {"dtype": "language", "shape": [1]}})
+
+
+def test_resume_keeps_only_the_first_episodes_asked_for(tmp_path):
+    rng = np.random.default_rng(5)
+    eps = [make_episode(rng, 3 + i) for i in range(3)]
+    root = tmp_path / "d"
+    with L.DatasetWriter(root, FPS, FEATURES) as w:
+        for e, task in zip(eps, ["a", "b", "c"]):
+            w.add_episode(e, task)
+    with pytest.raises(L.LeRobotFormatError, match="cannot keep 4 episodes: the dataset holds 3"):
+        L.DatasetWriter.resume(root, episodes=4)
+    w = L.DatasetWriter.resume(root, episodes=1)  # a caller whose own record ends after episode 0
+    assert w.num_episodes == 1 and w.num_frames == 3 and w.tasks == ["a"]
+    info, back = L.read_dataset(root)  # cut back on disk already: plain readers see one episode, one task
+    assert info["total_episodes"] == 1 and info["total_frames"] == 3 and L.read_tasks(root) == ["a"]
+    assert sum(pq.read_metadata(f).num_rows for f in root.glob("data/*/*.parquet")) == 3
+    w.add_episode(eps[2], "c")
+    w.close()
+    info, back = L.read_dataset(root)
+    assert info["total_episodes"] == 2 and [b["task"] for b in back] == ["a", "c"]
+    np.testing.assert_array_equal(back[1]["action"], eps[2]["action"])
+
+
+def test_cross_check_with_the_real_lerobot(tmp_path):
+    """Where the real ``lerobot`` is installed (Python >= 3.12 with torch): it loads what findjax writes."""
+    pytest.importorskip("lerobot", reason="the real lerobot package is not installed here (it needs Python >= 3.12 "
+                                          "and torch; not part of the CPU suite)")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rng = np.random.default_rng(6)
+    eps = [make_episode(rng, 4), make_episode(rng, 3)]
+    root = tmp_path / "d"
+    L.write_dataset(root, eps, TASKS[:2], FPS, features=FEATURES)
+    ds = LeRobotDataset("local/findjax-cross-check", root=root)
+    assert ds.num_episodes == 2 and ds.num_frames == 7 and ds.fps == FPS
+    item = ds[4]  # episode 1, frame 0
+    np.testing.assert_allclose(np.asarray(item["action"]), eps[1]["action"][0])
+    assert item["task"] == TASKS[1]

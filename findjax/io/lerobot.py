@@ -260,6 +260,10 @@ def _canonical_feature(key: str, ft: Mapping, *, for_write: bool, file: str | No
                                          field=f"features.{key}.shape")
             if out["names"] is None:
                 out["names"] = ["height", "width", "channels"]
+    elif dtype == "language":  # lerobot's language columns: read as text when they are string columns
+        if for_write:
+            raise LeRobotFormatError("'language' features are read, not written, by this module; use dtype "
+                                     "'string'", file=file, field=key)
     elif dtype == "string":
         if shape != (1,):
             raise LeRobotFormatError(f"string features have shape [1], got {shape}", file=file,
@@ -1239,8 +1243,19 @@ def _decode_images(col, ft: Mapping, rel: str, key: str, first_frame: int) -> np
         if img.shape != shape:
             raise LeRobotFormatError(f"frame {first_frame + i}: image of shape {img.shape}, info.json says "
                                      f"{list(shape)}", file=rel, field=key)
+        if img.dtype not in _IMAGE_DTYPES:
+            raise LeRobotFormatError(f"frame {first_frame + i}: image of dtype {img.dtype} is not read (uint8, "
+                                     "uint16 and float32 images are)", file=rel, field=key)
+        if i == 0 and img.dtype != out.dtype:  # depth maps (lerobot's is_depth_map: uint16 / float32 TIFF)
+            out = np.empty(out.shape, img.dtype)
+        elif img.dtype != out.dtype:
+            raise LeRobotFormatError(f"frame {first_frame + i}: image of dtype {img.dtype} after frames of "
+                                     f"{out.dtype}", file=rel, field=key)
         out[i] = img
     return out
+
+
+_IMAGE_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
 
 
 def read_dataset(
@@ -1253,8 +1268,9 @@ def read_dataset(
     """Read a LeRobot v3.0 dataset: ``(info, episodes)``.
 
     ``info`` is meta/info.json as a dict. Each episode is a dict with every non-video feature as a numpy array
-    (scalar features ``(T,)``, vectors ``(T, n)``, images ``(T, H, W, C)`` uint8, or the raw PNG bytes list if
-    ``decode_images=False``) and ``'task'``. ``episodes`` selects episode indices. Video features raise
+    (scalar features ``(T,)``, vectors ``(T, n)``, images ``(T, H, W, C)`` of their stored dtype: uint8, or uint16
+    / float32 for lerobot's depth maps (TIFF), any other refused; or the raw bytes list if ``decode_images=False``;
+    ``language`` string columns as object arrays of text) and ``'task'``. ``episodes`` selects episode indices. Video features raise
     :class:`LeRobotFormatError` unless ``skip_videos=True``. Every inconsistency raises LeRobotFormatError naming
     the file and the field.
     """
@@ -1311,6 +1327,11 @@ def read_dataset(
                         ep[key] = col.combine_chunks().field("bytes").to_pylist()
                 elif ft["dtype"] == "string":
                     ep[key] = np.asarray(col.to_pylist(), dtype=str)
+                elif ft["dtype"] == "language":
+                    if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
+                        raise LeRobotFormatError(f"language feature stored as {col.type}: only string columns are "
+                                                 "read", file=rel, field=key)
+                    ep[key] = np.asarray(col.to_pylist(), dtype=object)
                 else:
                     ep[key] = _column_to_numpy(col, ft, rel, key)
             if not np.array_equal(ep["index"], np.arange(r["dataset_from_index"], r["dataset_to_index"])):
