@@ -54,7 +54,7 @@ def _client(srv, **kw):
 
 
 def _agent(srv):
-    return VLMAgent(VLMConfig(model="fake-vlm", base_url=srv.base_url, api_key_env=KEY_ENV, timeout_s=0.5,
+    return VLMAgent(VLMConfig(model="fake-vlm", base_url=srv.base_url, api_key_env=KEY_ENV, timeout_s=2.0,
                               max_retries=2, retry_backoff_s=0.01))
 
 
@@ -137,7 +137,7 @@ def test_failure_cases_end_in_documented_outcomes(tmp_path, key):
     sel = fakes.selection_answer
     script = [
         # ep 0: an unknown task name (dropped); the verdict arrives only after a slow attempt timed out
-        fakes.Ok(sel(FEASIBLE + ["juggle the cubes"])), fakes.Slow(1.5, fakes.Ok(fakes.judge_answer(True))),
+        fakes.Ok(sel(FEASIBLE + ["juggle the cubes"])), fakes.Slow(4.0, fakes.Ok(fakes.judge_answer(True))),
         fakes.Ok(fakes.judge_answer(True)),
         # ep 1: HTTP 500 then a good selection; the judge answers malformed JSON every time -> unjudged
         fakes.Fail(500), fakes.Ok(sel(FEASIBLE)), fakes.Ok("not json"), fakes.Ok("{\"success\": \"yes\"}"),
@@ -160,7 +160,7 @@ def test_failure_cases_end_in_documented_outcomes(tmp_path, key):
     assert len(eps) == 4  # nothing lost from the episode log
     e0, e1, e2, e3 = eps
     assert e0["feasible"]["dropped"] == ["juggle the cubes"] and e0["feasible"]["names"] == FEASIBLE
-    assert e0["verdict"]["attempts"] == 2 and e0["verdict"]["attempt_latencies_s"][0] >= 0.5
+    assert e0["verdict"]["attempts"] == 2 and e0["verdict"]["attempt_latencies_s"][0] >= 2.0
     assert e0["policy"]["outages"] == 1 and e0["policy"]["outage_s"] > 0
     assert [ln["type"] for ln in lines if ln["type"].startswith("policy")] == ["policy_lost", "policy_back"]
     assert e1["feasible"]["valid"] and e1["feasible"]["attempts"] == 2

@@ -189,6 +189,8 @@ class RobotLoopConfig(NamedTuple):
     sim_recover_on_intervention: bool = True  # SimRobot: an intervention command re-lays out the scene
     wait_for_person_s: float = 1800.0  # a person who does not answer within this: stop cleanly (NeedsPerson)
     checkpoint_every: int = 1  # episodes between learner checkpoints (episode files: every episode)
+    control_period_s: float | None = None  # pace each step to this wall-clock period; None: the robot's
+    # ``ctrl_dt`` (SimRobot: 0.02 s) if it has one; 0: unpaced
     fps: int | None = None  # dataset fps; None: from the robot's control period (SimRobot) or 15 (DROID)
     seed: int = 0
 
@@ -233,6 +235,16 @@ def _features(obs, mode: str, size) -> tuple[np.ndarray, np.ndarray]:
             img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
         views.append(img)
     return np.stack(views).astype(np.uint8), state
+
+
+def _period_stats(periods: list[float], nominal: float) -> dict:
+    """Median / p99 / max of an episode's control periods (s), the nominal period and the periods over it by 10 %."""
+    if not periods:
+        return {"nominal_s": nominal, "steps": 0}
+    x = np.asarray(periods)
+    return {"nominal_s": nominal, "steps": int(x.size), "median_s": float(np.median(x)),
+            "p99_s": float(np.quantile(x, 0.99)), "max_s": float(x.max()),
+            "over_10pct": int((x > 1.1 * nominal).sum()) if nominal else None, "periods_s": x.round(6).tolist()}
 
 
 def _repair_jsonl(path: Path) -> None:
@@ -342,6 +354,13 @@ class RobotEnvSide:
             return a[0], info.accepted[0]
 
         self._act = jax.jit(act)
+
+    @property
+    def control_period(self) -> float:
+        p = self.cfg.control_period_s
+        if p is None:
+            p = float(getattr(self.robot, "ctrl_dt", 0.0) or 0.0)
+        return float(p)
 
     # -- checkpoints ------------------------------------------------------------------------------------------
     def _restore(self, resume: dict, root: Path, fps: int) -> None:
@@ -557,7 +576,18 @@ class RobotEnvSide:
         engaged: dict[str, int] = {}
         accepted = 0
         t = 0
+        period = self.control_period
+        periods: list[float] = []
+        tick = time.perf_counter()
         while t < cfg.max_steps and not stop.is_set():
+            if period:  # the robot's control rate: a late step starts at once, the next one a period later
+                now = time.perf_counter()
+                if t and now < tick + period:
+                    time.sleep(tick + period - now)
+                now = time.perf_counter()
+                if t:
+                    periods.append(now - tick)
+                tick = now
             obs = self.robot.observe()
             query = self.policy.needs_query(instruction)
             try:
@@ -666,6 +696,7 @@ class RobotEnvSide:
                        "latency_max_s": float(np.max(lat)) if lat else None, "outages": outages,
                        "outage_s": outage_s, "errors": policy_errors},
             "residual_accepted": accepted, "safety_engaged": engaged,
+            "control": _period_stats(periods, period),
             "curriculum_success_rate": np.asarray(C.success_rate(p))[0].round(4).tolist(),
         })
         self.write_stats()
