@@ -25,6 +25,10 @@ Threads and queues:
   either thread stops both and is re-raised in the calling thread (the original exception, with a note naming the
   thread); a thread that does not end within the timeout raises :class:`ThreadJoinTimeout`. Ctrl-C
   (``KeyboardInterrupt``) in the calling thread stops both threads, holds the environment still, and propagates.
+  After a stop, :meth:`AsyncLoop.drain` inserts what is still queued into the replay;
+- checkpoints: :meth:`AsyncLoop.snapshot` takes the learner's state, replay, key and the queued transitions
+  between two learner steps (``learner_lock``); ``after_episode(loop, records)`` runs in the collector thread after
+  each episode; :meth:`AsyncLoop.preload` queues a resumed run's transitions before the threads start.
 
 The environment side decides what an "episode" is and what a transition holds: :class:`SimEnvSide` (here) drives
 one or a few MJX workspaces through the reset-free loop of ``findjax.agent.loop`` (the default imperfect base

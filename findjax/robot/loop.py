@@ -22,13 +22,20 @@ Per episode (the collector thread of :mod:`findjax.robot.learner`, through :clas
    under ``images/``, intervention), one LeRobot v3.0 episode in ``dataset/`` (``findjax.io.lerobot``, committed
    before the next episode starts), and the Table-1 arrays in ``episodes.npz`` (``findjax stats out/episodes.npz``).
 
+Every step is paced to the robot's control period (``control_period_s``; the episode's periods are audited).
+
 A lost policy server (``PolicyServerLost`` after the client's own re-sends and reconnects): the robot is stopped
 and held still, the loop reconnects with exponential backoff (``reconnect_backoff_s`` doubling up to
-``reconnect_backoff_max_s``) and resumes the same episode with a fresh chunk; after ``policy_outage_s`` without a
-server it gives up (``PolicyServerLost`` surfaces from :func:`run_robot`, the robot stopped). A policy-server
-error frame or a malformed reply ends the episode early (logged; the verdict is still asked for).
-Ctrl-C: both threads stop, the robot is stopped, the dataset and logs are closed; :func:`run_robot` returns with
-``interrupted: true``.
+``reconnect_backoff_max_s``) and resumes the same episode with a fresh chunk; after ``policy_outage_s`` without an
+answer (counted from the first unanswered request: a server that accepts connections and never answers counts)
+it gives up: a ``gave_up`` audit line and ``PolicyServerLost`` from :func:`run_robot`, the robot stopped and the
+run checkpointed. An outage the client absorbs in its own retries is audited as ``policy_retried`` with its length.
+A policy-server error frame or a malformed reply ends the episode early (logged; the verdict is still asked for).
+A person who does not answer within ``wait_for_person_s``: ``gave_up`` and :class:`NeedsPerson`, checkpointed.
+Commands still pending after the last episode are recorded (an intervention reaches the audit and Table 1).
+Ctrl-C or ``q``: both threads stop, the robot is stopped, every collected transition goes into the replay, the
+run is checkpointed and the dataset and logs are closed; :func:`run_robot` returns with ``interrupted`` /
+``quit``. Checkpoints and ``resume=True``: :mod:`findjax.robot.checkpoint`.
 """
 from __future__ import annotations
 
