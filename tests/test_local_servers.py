@@ -68,3 +68,15 @@ def test_vlm_stand_in_is_the_oracle(robot, monkeypatch):
             res = agent.judge(img, img, TASKS[t].instruction)
             assert res.valid and res.success is bool(judge(z, z, np.int32(t)))
     assert os.environ["FINDJAX_TEST_LOCAL_VLM_KEY"] == "any"
+
+
+def test_robot_command_checks_its_servers_options():
+    from findjax import cli
+
+    with pytest.raises(SystemExit, match="--local-servers needs --sim"):
+        cli.main(["robot", "--local-servers", "--no-stdin"])
+    with pytest.raises(SystemExit, match="--vlm-model is required"):
+        cli.main(["robot", "--sim", "--no-stdin"])
+    args = cli.build_parser().parse_args(["robot", "--sim", "--local-servers", "--resume", "--checkpoint-every", "5",
+                                          "--policy-outage", "60", "--wait-for-person", "600"])
+    assert args.resume and args.checkpoint_every == 5 and args.policy_outage == 60 and args.wait_for_person == 600

@@ -316,7 +316,7 @@ class RobotEnvSide:
             raise ValueError(f"RobotLoopConfig.obs_mode must be one of {OBS_MODES}, got {config.obs_mode!r}")
         if config.max_steps < 1:
             raise ValueError(f"RobotLoopConfig.max_steps must be >= 1, got {config.max_steps}")
-        if not config.wait_for_person_s > 0 or not config.policy_outage_s > 0:
+        if not all(isinstance(x, (int, float)) and x > 0 for x in (config.wait_for_person_s, config.policy_outage_s)):
             raise ValueError(f"RobotLoopConfig.wait_for_person_s and policy_outage_s must be > 0 (every wait is "
                              f"bounded), got {config.wait_for_person_s}, {config.policy_outage_s}")
         self.cfg = config
