@@ -272,8 +272,9 @@ def _robot_args(p) -> None:
     p.add_argument("--out", default="runs/robot", help="run folder")
     p.add_argument("--resume", action="store_true",
                    help="go on with the run in --out from its checkpoints (--episodes counts the episodes in all)")
-    p.add_argument("--checkpoint-every", type=int, default=1,
-                   help="episodes between learner checkpoints (every episode's own state is always saved)")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="episodes between learner checkpoints (parameters, optimizer, the whole replay); every "
+                        "episode's own state and transitions are saved after it, so a kill loses no episode")
     p.add_argument("--policy-outage", type=float, default=300.0,
                    help="seconds without an answer from the policy server before the run stops (checkpointed)")
     p.add_argument("--wait-for-person", type=float, default=1800.0,

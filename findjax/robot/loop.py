@@ -195,7 +195,7 @@ class RobotLoopConfig(NamedTuple):
     auto_recover: bool = False  # SimRobot only: no feasible task -> re-lay out the scene itself (category 1)
     sim_recover_on_intervention: bool = True  # SimRobot: an intervention command re-lays out the scene
     wait_for_person_s: float = 1800.0  # a person who does not answer within this: stop cleanly (NeedsPerson)
-    checkpoint_every: int = 1  # episodes between learner checkpoints (episode files: every episode)
+    checkpoint_every: int = 10  # episodes between learner checkpoints (episode files: every episode)
     control_period_s: float | None = None  # pace each step to this wall-clock period; None: the robot's
     # ``ctrl_dt`` (SimRobot: 0.02 s) if it has one; 0: unpaced
     fps: int | None = None  # dataset fps; None: from the robot's control period (SimRobot) or 15 (DROID)
