@@ -10,7 +10,7 @@ Every control period of every episode but the first (the residual policy's compi
 reports median / p99 / max, the share over the nominal period by more than 10 %, and the learner's updates and
 its lag (transitions queued ahead of it at episode starts, the paper's bound 2000).
 
-    python benchmarks/bench_robot_control.py --episodes 6 --max-steps 150 --out benchmarks/results/robot_control_cpu.json
+    python benchmarks/bench_robot_control.py --episodes 3 --max-steps 100 --out benchmarks/results/robot_control_cpu.json
 """
 from __future__ import annotations
 
@@ -69,17 +69,23 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    import logging
+
     import jax
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     res = {"command": "python benchmarks/bench_robot_control.py --episodes %d --max-steps %d" % (a.episodes,
                                                                                               a.max_steps),
            "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "machine": platform.machine(),
-           "runs": [run(s, a.episodes, a.max_steps, a.seed) for s in ("off", "on")]}
-    text = json.dumps(res, indent=1)
-    print(text)
-    if a.out:
-        with open(a.out, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+           "runs": []}
+    for setting in ("off", "on"):  # written after each run, so a run cut short keeps the one before
+        res["runs"].append(run(setting, a.episodes, a.max_steps, a.seed))
+        text = json.dumps(res, indent=1)
+        print(text, flush=True)
+        if a.out:
+            with open(a.out, "w", encoding="utf-8") as f:
+                f.write(text + "\n")
 
 
 if __name__ == "__main__":
