@@ -176,10 +176,26 @@ def _cmd_robot(args) -> int:
     from findjax.robot.learner import AsyncConfig
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    local = None
+    if args.local_servers and not args.sim:
+        raise SystemExit("findjax robot: --local-servers needs --sim (the stand-ins read the simulator)")
+    if args.local_servers:
+        args.convention = "ee_pose"  # the base-policy stand-in commands end-effector poses
+    elif not args.vlm_model:
+        raise SystemExit("findjax robot: --vlm-model is required (or --sim --local-servers)")
     if args.sim:
         from findjax.robot.sim_robot import SimRobot
 
         robot = SimRobot(convention=args.convention, seed=args.seed, image_size=(args.image_size, args.image_size))
+        if args.local_servers:
+            from findjax.robot.local_servers import start_local_servers
+
+            local = start_local_servers(robot, seed=args.seed)
+            args.policy_url, args.vlm_base_url = local[0].uri, local[1].base_url
+            args.vlm_model = args.vlm_model or local[1].model
+            os.environ.setdefault(args.vlm_api_key_env, "local")  # the stand-in takes any key
+            print(f"local stand-ins: pi0.5 = the base policy at {args.policy_url}, VLM = the oracle at "
+                  f"{args.vlm_base_url}", flush=True)
     elif args.franky_ip:
         from findjax.adapters.robot import FrankyRobot, opencv_camera
 
@@ -205,10 +221,21 @@ def _cmd_robot(args) -> int:
         channel.start_stdin()
     print(robot_loop.COMMAND_HELP, flush=True)
     cfg = robot_loop.RobotLoopConfig(max_steps=args.max_steps, obs_mode=args.obs_mode, seed=args.seed,
-                                     auto_recover=args.auto_recover, record_images=not args.no_images)
-    summary = robot_loop.run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel,
-                                   seed=args.seed, async_config=AsyncConfig(max_ahead=args.max_ahead),
-                                   min_replay=args.min_replay)
+                                     auto_recover=args.auto_recover, record_images=not args.no_images,
+                                     checkpoint_every=args.checkpoint_every, policy_outage_s=args.policy_outage,
+                                     wait_for_person_s=args.wait_for_person)
+    try:
+        summary = robot_loop.run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel,
+                                       seed=args.seed, async_config=AsyncConfig(max_ahead=args.max_ahead),
+                                       min_replay=args.min_replay, resume=args.resume)
+    except FileExistsError as err:
+        raise SystemExit(f"findjax robot: {err}") from None
+    except (robot_loop.NeedsPerson, robot_loop.PolicyServerLost) as err:
+        step = robot_loop.NEXT_STEP[type(err).__name__]
+        raise SystemExit(f"findjax robot: {type(err).__name__}: {err}\n{step}") from None
+    finally:
+        for srv in local or ():
+            srv.close()
     summary.pop("records", None)
     print(json.dumps(robot_loop._jsonable(summary), indent=1))
     return 130 if summary.get("interrupted") else 0
@@ -218,8 +245,13 @@ def _robot_args(p) -> None:
     p.add_argument("--policy-url", default="ws://127.0.0.1:8000", help="openpi policy server (ws://host:port)")
     p.add_argument("--policy-api-key-env", default="OPENPI_API_KEY", help="env var with the server's key, if any")
     p.add_argument("--vlm-base-url", default=None, help="OpenAI-compatible endpoint (default: the SDK's)")
-    p.add_argument("--vlm-model", required=True, help="the VLM's model name at that endpoint")
+    p.add_argument("--vlm-model", default=None, help="the VLM's model name at that endpoint (required unless "
+                                                     "--local-servers)")
     p.add_argument("--vlm-api-key-env", default="OPENAI_API_KEY", help="env var with the VLM endpoint's key")
+    p.add_argument("--local-servers", action="store_true",
+                   help="--sim: start local stand-ins on 127.0.0.1 (pi0.5 = findjax's base policy over openpi's "
+                        "protocol, VLM = the oracle judge behind an OpenAI-compatible API) instead of "
+                        "--policy-url / --vlm-base-url; implies --convention ee_pose")
     p.add_argument("--vlm-timeout", type=float, default=30.0, help="seconds per VLM request")
     p.add_argument("--sim", action="store_true", help="run on a SimRobot (one simulated workspace)")
     p.add_argument("--franky-ip", default=None, help="a Franka through franky-control (untested example)")
@@ -239,6 +271,16 @@ def _robot_args(p) -> None:
     p.add_argument("--no-stdin", action="store_true", help="do not read commands from stdin")
     p.add_argument("--seed", type=int, default=0, help="seed of the learner and the SimRobot")
     p.add_argument("--out", default="runs/robot", help="run folder")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with the run in --out from its checkpoints (--episodes counts the episodes in all)")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="episodes between learner checkpoints (parameters, optimizer, the whole replay); every "
+                        "episode's own state and transitions are saved after it, so a kill loses no episode")
+    p.add_argument("--policy-outage", type=float, default=300.0,
+                   help="seconds without an answer from the policy server before the run stops (checkpointed)")
+    p.add_argument("--wait-for-person", type=float, default=1800.0,
+                   help="seconds to wait for a person (resume after an intervention, pause, nothing feasible) "
+                        "before the run stops (checkpointed)")
 
 
 def _cmd_vlm_eval(args) -> int:

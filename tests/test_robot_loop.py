@@ -47,13 +47,14 @@ def key(monkeypatch):
 
 
 def _client(srv, **kw):
+    kw = dict(dict(timeout=2.0, max_retries=1, reconnect_attempts=2, backoff_initial_s=0.01, backoff_max_s=0.02),
+              **kw)
     return OpenPIClient(srv.uri, port=None, key_map=KEY_MAP, action_convention="ee_pose", open_loop_horizon=HORIZON,
-                        timeout=2.0, max_retries=1, reconnect_attempts=2, backoff_initial_s=0.01,
-                        backoff_max_s=0.02, **kw)
+                        **kw)
 
 
 def _agent(srv):
-    return VLMAgent(VLMConfig(model="fake-vlm", base_url=srv.base_url, api_key_env=KEY_ENV, timeout_s=0.5,
+    return VLMAgent(VLMConfig(model="fake-vlm", base_url=srv.base_url, api_key_env=KEY_ENV, timeout_s=2.0,
                               max_retries=2, retry_backoff_s=0.01))
 
 
@@ -61,15 +62,17 @@ def _is_judge(body):
     return body.get("response_format", {}).get("json_schema", {}).get("name") == "success_judgement"
 
 
-def _run(tmp_path, vlm_script, policy_script=(), episodes=4, responder=None, channel=None, seed=0):
+def _run(tmp_path, vlm_script, policy_script=(), episodes=4, responder=None, channel=None, seed=0, resume=False,
+         config_kw=None, client_kw=None):
     robot = SimRobot(convention="ee_pose", image_size=IMG, seed=seed, home_steps=5)
     cfg = RL.RobotLoopConfig(max_steps=STEPS, obs_mode="proprio", reconnect_backoff_s=0.01,
-                             reconnect_backoff_max_s=0.02, policy_outage_s=20.0, seed=seed)
+                             reconnect_backoff_max_s=0.02, policy_outage_s=20.0, seed=seed)._replace(
+                                 **(config_kw or {}))
     with fakes.FakeOpenPIServer(ee_policy, script=list(policy_script), lifetime_s=120) as pol, \
             fakes.FakeOpenAIServer(responder, script=list(vlm_script), lifetime_s=120) as vlm:
-        summary = RL.run_robot(robot, _agent(vlm), _client(pol), tmp_path / "run", episodes, config=cfg,
-                               learner_cfg=LCFG, hparams=HP, async_config=AsyncConfig(max_ahead=2000),
-                               channel=channel, capacity=256, min_replay=8, seed=seed)
+        summary = RL.run_robot(robot, _agent(vlm), _client(pol, **(client_kw or {})), tmp_path / "run", episodes,
+                               config=cfg, learner_cfg=LCFG, hparams=HP, async_config=AsyncConfig(max_ahead=2000),
+                               channel=channel, capacity=256, min_replay=8, seed=seed, resume=resume)
         requests = list(pol.requests)
     return summary, robot, requests
 
@@ -134,7 +137,7 @@ def test_failure_cases_end_in_documented_outcomes(tmp_path, key):
     sel = fakes.selection_answer
     script = [
         # ep 0: an unknown task name (dropped); the verdict arrives only after a slow attempt timed out
-        fakes.Ok(sel(FEASIBLE + ["juggle the cubes"])), fakes.Slow(1.5, fakes.Ok(fakes.judge_answer(True))),
+        fakes.Ok(sel(FEASIBLE + ["juggle the cubes"])), fakes.Slow(4.0, fakes.Ok(fakes.judge_answer(True))),
         fakes.Ok(fakes.judge_answer(True)),
         # ep 1: HTTP 500 then a good selection; the judge answers malformed JSON every time -> unjudged
         fakes.Fail(500), fakes.Ok(sel(FEASIBLE)), fakes.Ok("not json"), fakes.Ok("{\"success\": \"yes\"}"),
@@ -157,7 +160,7 @@ def test_failure_cases_end_in_documented_outcomes(tmp_path, key):
     assert len(eps) == 4  # nothing lost from the episode log
     e0, e1, e2, e3 = eps
     assert e0["feasible"]["dropped"] == ["juggle the cubes"] and e0["feasible"]["names"] == FEASIBLE
-    assert e0["verdict"]["attempts"] == 2 and e0["verdict"]["attempt_latencies_s"][0] >= 0.5
+    assert e0["verdict"]["attempts"] == 2 and e0["verdict"]["attempt_latencies_s"][0] >= 2.0
     assert e0["policy"]["outages"] == 1 and e0["policy"]["outage_s"] > 0
     assert [ln["type"] for ln in lines if ln["type"].startswith("policy")] == ["policy_lost", "policy_back"]
     assert e1["feasible"]["valid"] and e1["feasible"]["attempts"] == 2
