@@ -56,7 +56,8 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path, capsys):
     assert meta_a["windows"] == meta_b["windows"]
 
     def strip(rs):
-        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "env_steps_per_s", "eval_s", "wall_s_process")}
+        clock = ("time", "chunk_s", "env_steps_per_s", "eval_s", "wall_s_process")
+        return [{k: v for k, v in r.items() if k not in clock}
                 for r in rs]
 
     assert strip(records(out / "metrics.jsonl")) == strip(records(ref_out / "metrics.jsonl"))
