@@ -12,25 +12,13 @@ from findjax.policy.base import Imperfection, _bias_dirs, make_base_policy, task
 from findjax.sim import scene as L
 from findjax.tasks import INVERSE
 
-W, T = 4, 250  # the loop test: 4 workspaces for 5 s
+from conftest import LOOP_STEPS as T, LOOP_WORKSPACES as W  # 4 workspaces for 5 s
 
 
 @pytest.fixture(scope="module")
-def loop_run(sim):
-    reset, act = make_base_policy(Imperfection.perfect())
-    init, step = make_loop(sim.ws, W, reset, act)
-
-    @jax.jit
-    def run(key):
-        st = init(key)
-
-        def body(st, k):
-            st, ev, (z, a_base, a, z_post) = step(st, k)
-            return st, (ev, z_post)
-
-        return jax.lax.scan(body, st, jax.random.split(key, T))
-
-    return run(jax.random.PRNGKey(0))
+def loop_run(loop_program):
+    st, ev, z_post, _, _ = loop_program.run(jax.random.PRNGKey(0))
+    return st, (ev, z_post)
 
 
 def test_loop_episodes_feed_curriculum_in_order(loop_run):
