@@ -280,3 +280,90 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
     assert capsys.readouterr().out == text
     with pytest.raises(SystemExit, match="--last"):
         mod.main([str(out), "--last", "0"])
+
+
+class _Clock:
+    """A stand-in for ``time`` inside findjax.train.run: it stands still except where the trainer's programs run,
+    each chunk taking ``chunk_s`` and each evaluation ``eval_s`` (so the budget's prediction is checked exactly)."""
+
+    def __init__(self, chunk_s, eval_s):
+        self.now, self.chunk_s, self.eval_s = 0.0, chunk_s, eval_s
+
+    def perf_counter(self):
+        return self.now
+
+    monotonic = perf_counter
+
+    def timed(self, trainer):
+        clock = self
+
+        class Timed:
+            def __getattr__(self, name):
+                return getattr(trainer, name)
+
+            def chunk(self, *a):
+                clock.now += clock.chunk_s
+                return trainer.chunk(*a)
+
+            def evaluate(self, *a):
+                clock.now += clock.eval_s
+                return trainer.evaluate(*a)
+
+        return Timed()
+
+
+@pytest.mark.parametrize("deadline, reserve, chunks_done", [(3350.0, 0.0, 3), (3350.0, 100.0, 2), (3250.0, 0.0, 2)])
+def test_time_budget_predicts_the_next_chunk_and_its_evaluation(trainer, tmp_path, monkeypatch, deadline, reserve,
+                                                                chunks_done):
+    """Chunks of 100 s and evaluations of 1000 s on a clock that moves only with them: before the last chunk
+    (t = 2200 s: evaluations at 0 and 400 online steps, two chunks) the run predicts 100 s for the chunk and
+    1000 s for the evaluation due after it, so it goes on iff 3300 s <= deadline - final reserve; the reserve
+    (``--final-reserve``) counts as a deadline that much earlier."""
+    from findjax.train import run
+
+    clock = _Clock(100.0, 1000.0)
+    monkeypatch.setattr(run, "time", clock)
+    over = TINY + ["run.final_eval_rollouts=0", "run.checkpoint_every=0"]
+    s = run.run("cpu", over, out=str(tmp_path / "b"), quiet=True, trainer=clock.timed(trainer), deadline=deadline,
+                final_reserve_s=reserve)
+    assert s["chunks_done"] == chunks_done and s["stopped_by_budget"] == (chunks_done < 3)
+    assert (tmp_path / "b" / "checkpoints" / f"ckpt_{chunks_done:010d}.npz").exists()
+
+
+def test_gpu_preset_resolves_on_cpu():
+    """``--preset gpu`` builds its configuration here without running: the sizes its comments and the README
+    state, and a 3-variant x 5-seed study's members from it (``--seeds 5``; no program is traced)."""
+    from findjax.train import run
+
+    res = resolve("gpu")
+    t, r = res.train, res.run
+    assert (t.num_workspaces, t.chunk_steps, t.learner.utd, t.learner.batch_size, t.learner.hidden) == \
+        (256, 100, 20, 256, (256, 256))
+    assert r.chunks * t.num_workspaces * t.chunk_steps == 1_024_000
+    assert (r.eval_rollouts, r.final_eval_rollouts, r.demos_per_task) == (20, 150, 50)
+    assert r.chunks * t.num_workspaces * t.chunk_steps // r.eval_every + 1 == 21  # evaluation points
+    rows, hp, lp = run.members_of(resolve("gpu", {"run": {"seeds": 5}}), {"full": {}, "no_curriculum": {"loop": {"use_curriculum": False}},
+                                        "no_gate": {"hparams": {"gate_on": 0}}})
+    assert len(rows) == 15 and hp.gate_on.shape == (15,)
+    assert [bool(x) for x in lp.use_curriculum] == [True] * 5 + [False] * 5 + [True] * 5
+    assert [float(x) for x in hp.gate_on] == [1.0] * 10 + [0.0] * 5
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--variant", "a:eps=0.1"], "section"),
+    (["--variant", "a:loop.eps=1.5"], r"variant 'a'.*loop\.eps"),
+    (["--variant", "a", "--variant", "b:train.num_workspaces=8"], r"variant 'b'.*hparams\.\* and loop\.\*"),
+    (["--variant", "a:loop.nosuch=1"], r"loop\.nosuch"),
+])
+def test_sweep_variant_errors_are_named(tmp_path, capsys, argv, message):
+    """``findjax sweep --variant`` errors: exit status 2 and one line naming the variant and field, before anything
+    is compiled or written."""
+    import re
+
+    from findjax.cli import main
+
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--out", str(out)] + argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(message, err[0]), err
+    assert not out.exists()
