@@ -128,8 +128,7 @@ def tiny_trainer():
 
 @pytest.fixture(scope="session")
 def tiny_sweep_trainer():
-    """The tiny run's programs over a sweep of tiny_run.SWEEP_MEMBERS members (tests/tiny_run.py), one per process
-    (test_sweep.py runs in the tiny run's process: its members are compared with ``tiny_trainer``'s runs)."""
+    """The tiny run's programs over a sweep of tiny_run.SWEEP_MEMBERS members (tests/tiny_run.py), one per process."""
     from tiny_run import make_sweep_trainer
 
     return make_sweep_trainer()
@@ -182,16 +181,15 @@ def loop_program(sim):
 # ----------------------------------------------------------------------------- scheduling
 # The suite runs in 2 processes (pytest-xdist, --dist loadgroup, pyproject.toml). Every test gets an xdist_group
 # mark: its file's name, or for the files below one shared group, so that a group's tests run in one process and
-# share its session fixtures' programs and data: test_train_resume.py, test_train.py, test_wiring.py,
-# test_sweep.py and test_demos.py share the tiny run's chunk, init and evaluator (tiny_trainer; test_sweep.py
-# compares tiny_sweep_trainer's members with its runs), the expert recording (expert_recording) and the default
+# share its session fixtures' programs and data: test_train_resume.py, test_train.py, test_wiring.py and
+# test_demos.py share the tiny run's chunk, init and evaluator (tiny_trainer), the expert recording (expert_recording) and the default
 # base policy's relabelling program; test_agent_loop.py and test_loop_switches.py share the loop's init and step
 # (loop_program). With --no-loadscope-reorder (by default xdist 3.9 hands out the groups by their
 # number of tests, most first, which sent the slowest group, with few tests, last to run alone at the end), groups
 # go out in the order below: two to each process at the start, then one at a time as they finish. So the slowest
 # go first and the quick ones fill in behind them.
 _GROUPS = {"test_train_resume.py": "tiny_run", "test_train.py": "tiny_run", "test_demos.py": "tiny_run",
-           "test_wiring.py": "tiny_run", "test_sweep.py": "tiny_run",
+           "test_wiring.py": "tiny_run",
            "test_agent_loop.py": "loop", "test_loop_switches.py": "loop"}
 _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_sweep.py", "test_wiring.py",
                 "test_demos.py", "test_agent_loop.py", "test_loop_switches.py", "test_expert_eval.py",

@@ -37,3 +37,13 @@ def subprocess_env():
     env = dict(os.environ)  # the parent's XLA flags and compilation cache (conftest.py)
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+SWEEP_MEMBERS = 2  # the tiny sweep: 2 variants x 1 seed, or 1 variant x 2 seeds, on one compiled program
+
+
+def make_sweep_trainer():
+    """The tiny run's programs vmapped over SWEEP_MEMBERS members (the same shapes as ``make_trainer``)."""
+    from findjax.train import run
+
+    return run.Trainer(run.resolve_run("cpu", TINY), SWEEP_MEMBERS, eval_horizon=EVAL_HORIZON)

@@ -1,0 +1,103 @@
+"""Runs of several members (``findjax sweep``, ``run.seeds > 1``): the vmapped branch of train/run.py on the tiny
+run's shapes (tests/tiny_run.py, 2 members in one program), each member against the same configuration run alone
+on the 1-member program (its own process: the 1-member chunk's XLA compile comes from the persistent cache, so
+only its tracing is paid twice, and the two test processes share the work). Variant parse errors: test_train.py."""
+import json
+
+import numpy as np
+import pytest
+
+from tiny_run import TINY, records
+
+# no independent evaluation (the vmapped evaluator is not compiled); two chunks; no checkpoints but the last
+BASE = TINY + ["run.eval_rollouts=0", "run.eval_every=0", "run.chunks=2", "run.checkpoint_every=0"]
+# variant b: the residual off (the executed action is the base's) and no task ever marked feasible (every episode
+# untasked, one step long, recovered; the learner is fed nothing)
+B = {"hparams": {"residual_scale": 0.0}, "loop": {"feas_fi": 1.0}}
+EXACT = ("vectorised_steps", "critic_updates", "episodes", "episodes_this_chunk", "online_replay",
+         "refused_transitions") + tuple(f"tasks_sampled/{t}" for t in range(8))
+CLOSE = ("residual_norm", "gate_open")
+# the learner's float metrics: the vmapped program rounds differently, and over 168 critic updates the members'
+# losses drifted from the runs alone by up to 0.5 % (2 CPU cores)
+LEARNER = ("learner/critic_loss", "learner/q_mean")
+
+
+@pytest.fixture(scope="module")
+def sweep(tiny_sweep_trainer, tmp_path_factory):
+    from findjax.train import run
+
+    out = tmp_path_factory.mktemp("sweep") / "ab"
+    run.run("cpu", BASE, out=str(out), quiet=True, trainer=tiny_sweep_trainer, variants={"a": {}, "b": B})
+    return out
+
+
+@pytest.fixture(scope="module")
+def alone(tiny_trainer, tmp_path_factory):
+    from findjax.train import run
+
+    root = tmp_path_factory.mktemp("alone")
+    run.run("cpu", BASE, out=str(root / "a"), quiet=True, trainer=tiny_trainer)
+    over = BASE + ["hparams.residual_scale=0", "loop.feas_fi=1"]
+    run.run("cpu", over, out=str(root / "b"), quiet=True, trainer=tiny_trainer)
+    return root
+
+
+def member(recs, i):
+    return [r for r in recs if r["member"] == i]
+
+
+def same(got, want, what, close=CLOSE):
+    """Counters exactly; float metrics to rtol 1e-4 (a vmapped program of the same computation, rounded apart)."""
+    assert len(got) == len(want) == 2, what
+    for g, w in zip(got, want):
+        for k in EXACT:
+            assert g[k] == w[k], (what, k, g[k], w[k])
+        for k in close:
+            assert g.get(k) == pytest.approx(w.get(k), rel=1e-4, abs=1e-6), (what, k)
+        for k in LEARNER:
+            if w.get(k) is None:  # no update yet
+                assert g.get(k) is None, (what, k)
+            else:
+                assert g.get(k) == pytest.approx(w.get(k), rel=2e-2), (what, k)
+
+
+def test_sweep_members_match_their_configuration_run_alone(sweep, alone):
+    recs = records(sweep / "metrics.jsonl")
+    same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "variant a")
+    # with the residual scaled to 0 the executed action is the base's renormalised (its quaternion): the share of
+    # workspaces whose action differs from the base in any bit (gate_open) is decided by rounding
+    same(member(recs, 1), records(alone / "b" / "metrics.jsonl"), "variant b",
+         close=[k for k in CLOSE if k != "gate_open"])
+
+
+def test_each_variant_reaches_its_own_members_only(sweep):
+    cfg = json.loads((sweep / "config.json").read_text())
+    assert [(m["member"], m["variant"], m["seed_index"]) for m in cfg["members"]] == [(0, "a", 0), (1, "b", 0)]
+    assert [h["residual_scale"] for h in cfg["hparams"]] == [pytest.approx(cfg["hparams"][0]["residual_scale"]), 0.0]
+    assert cfg["hparams"][0]["residual_scale"] > 0
+    assert [p["feas_fi"] for p in cfg["loop_params"]] == [0.0, 1.0]
+    recs = records(sweep / "metrics.jsonl")
+    assert all(r["variant"] == ("a", "b")[r["member"]] and r["seed_index"] == 0 for r in recs)
+    a, b = member(recs, 0), member(recs, 1)
+    assert all(r["residual_norm"] > 1e-3 for r in a) and all(r["residual_norm"] < 1e-5 for r in b)
+    # b's feasibility noise: every one of its 4 x 100 steps an untasked episode, nothing in its replay; a's: none
+    assert sum(r["untasked_episodes_this_chunk"] for r in b) == 400 and b[-1]["online_replay"] == 0
+    assert sum(r["untasked_episodes_this_chunk"] for r in a) == 0 and a[-1]["online_replay"] > 0
+    from findjax.io import runs
+
+    ep = runs.load_episodes(sweep)
+    assert (ep["task"][ep["member"] == 1] == -1).all() and (ep["task"][ep["member"] == 0] >= 0).all()
+
+
+def test_seeds_of_one_variant_differ_and_seed_0_is_the_run_alone(tiny_sweep_trainer, alone, tmp_path):
+    from findjax.train import run
+
+    out = tmp_path / "seeds"
+    run.run("cpu", BASE + ["run.seeds=2"], out=str(out), quiet=True, trainer=tiny_sweep_trainer)
+    cfg = json.loads((out / "config.json").read_text())
+    assert [(m["variant"], m["seed_index"]) for m in cfg["members"]] == [("default", 0), ("default", 1)]
+    recs = records(out / "metrics.jsonl")
+    same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "seed 0")
+    s0, s1 = member(recs, 0), member(recs, 1)
+    tasks = lambda r: [r[f"tasks_sampled/{t}"] for t in range(8)]
+    assert any(tasks(x) != tasks(y) or x["learner/critic_loss"] != y["learner/critic_loss"] for x, y in zip(s0, s1))
