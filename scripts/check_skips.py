@@ -18,6 +18,11 @@ OPT_IN = {
     "tests/test_async_loop.py::test_sim_env_side_single_robot_run": "FINDJAX_SLOW_TESTS=1",
     "tests/test_language.py::test_recompute_matches_shipped_file": 'pip install -e ".[language]"',
     "tests/test_expert_eval.py::test_scripted_expert_clears_the_per_task_bar": "FINDJAX_EXPERT_BAR=1",
+    "tests/test_workspace_warp.py::test_budgets_are_sized_from_the_scene": 'pip install -e ".[warp]"',
+    "tests/test_workspace_warp.py::test_warp_tracks_the_jax_path_and_reports_no_overflow": 'pip install -e ".[warp]"',
+    "tests/test_workspace_warp.py::test_contact_overflow_is_counted_and_undone": 'pip install -e ".[warp]"',
+    "tests/test_workspace_warp.py::test_restart_on_warp_touches_only_selected_workspaces": 'pip install -e ".[warp]"',
+    "tests/test_lerobot.py::test_cross_check_with_the_real_lerobot": "pip install lerobot",
 }
 
 
