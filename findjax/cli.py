@@ -34,16 +34,9 @@ def _train_overrides(args) -> dict:
 
 
 def _parse_variants(items) -> dict | None:
-    """``name`` or ``name:section.field=value,section.field=value`` -> {name: nested overrides}."""
-    from findjax.train.config import parse_overrides
+    from findjax.train.config import parse_variants
 
-    if not items:
-        return None
-    out = {}
-    for item in items:
-        name, _, rest = item.partition(":")
-        out[name] = parse_overrides([kv for kv in rest.split(",") if kv]) if rest else {}
-    return out
+    return parse_variants(items)
 
 
 def _cmd_train(args) -> int:
@@ -143,23 +136,41 @@ def _cmd_demos(args) -> int:
 # ---------------------------------------------------------------------------------------------------------------
 def _cmd_stats(args) -> int:
     from findjax.analysis import table1
+    from findjax.analysis.members import SelectionError
+    from findjax.io.runs import RunFolderError
 
-    if os.path.isdir(args.run):
-        st = table1.stats_from_run(args.run, args.member)
-    else:
+    try:
+        if os.path.isdir(args.run):
+            rows = table1.study_stats(args.run, variant=args.variant, member=args.member, per_seed=args.per_seed)
+            print(table1.format_study(rows, paper=not args.no_paper))
+            return 0
+        if args.variant is not None or args.member is not None or args.per_seed:
+            raise SelectionError(f"{args.run}: --variant, --member and --per-seed select members of a run "
+                                 f"folder, not of an .npz of episodes")
+        if not os.path.exists(args.run):
+            raise RunFolderError(f"{args.run}: no such run folder or .npz file")
         st = table1.stats_from_npz(args.run, args.seconds_per_step)
+    except (SelectionError, RunFolderError) as e:
+        print(f"findjax stats: {e}", file=sys.stderr)
+        return 2
     print(table1.format_table(st, paper=not args.no_paper))
     return 0
 
 
 def _cmd_plot(args) -> int:
     from findjax.analysis import figures
-    from findjax.io.runs import load_run
+    from findjax.analysis.members import SelectionError
+    from findjax.io.runs import RunFolderError, load_run
 
-    run = load_run(args.run)
-    for p in figures.plot_run(run, args.out, member=args.member):
+    try:
+        run = load_run(args.run)
+        paths = figures.plot_run(run, args.out, member=args.member, variant=args.variant)
+    except (SelectionError, RunFolderError) as e:
+        print(f"findjax plot: {e}", file=sys.stderr)
+        return 2
+    for p in paths:
         print(p)
-    print(json.dumps(figures.final_table(run), indent=1))
+    print(json.dumps(figures.final_table(run, args.variant), indent=1))
     return 0
 
 
@@ -282,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     _train_args(sw, "runs/sweep")
     sw.add_argument("--variant", action="append", required=True, metavar="NAME[:SECTION.FIELD=VALUE,...]",
                     help="e.g. --variant full --variant no_curriculum:loop.use_curriculum=0 "
-                         "--variant no_gate:hparams.gate_on=0 (only hparams.* and loop.* may differ)")
+                         "--variant no_gate:hparams.gate_on=0 (only hparams.* and loop.* may differ; names are "
+                         "unique, letters, digits and _ . + -; list values keep their commas: x=[0,1])")
     sw.set_defaults(fn=_cmd_train)
 
     ev = sub.add_parser("eval", help="independent evaluation of a run's checkpoint (oracle judge, fresh layouts)")
@@ -318,18 +330,33 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     d.set_defaults(fn=_cmd_demos)
 
-    s = sub.add_parser("stats", help="autonomy statistics (the paper's Table 1) of a run")
+    s = sub.add_parser("stats", help="autonomy statistics (the paper's Table 1) of a run, per variant and seed",
+                       description="Table 1 of a run folder: one line per variant, its seeds pooled (every "
+                                   "seed's workspaces; the ratio's spread over seeds beside it), or per seed "
+                                   "with --per-seed or --member; the paper's line last. Or of an .npz of "
+                                   "per-episode arrays.")
     s.add_argument("run", help="a run folder, or an .npz of per-episode arrays (intervention, category, workspace, "
                                "episode_index, steps, start_time, end_time)")
-    s.add_argument("--member", type=int, default=0, help="run folder: which member (variant x seed)")
-    s.add_argument("--seconds-per-step", type=float, default=None, help="control period, for time without timestamps")
-    s.add_argument("--no-paper", action="store_true", help="leave out the paper's column")
+    s.add_argument("--variant", action="append", default=None, metavar="NAME",
+                   help="run folder: only this variant (repeatable)")
+    s.add_argument("--member", type=int, action="append", default=None, metavar="N",
+                   help="run folder: only member N (a line per member; repeatable)")
+    s.add_argument("--per-seed", action="store_true", help="run folder: a line per seed instead of pooling them")
+    s.add_argument("--seconds-per-step", type=float, default=None,
+                   help=".npz: control period, for time without timestamps (a run folder has its own)")
+    s.add_argument("--no-paper", action="store_true", help="leave out the paper's numbers")
     s.set_defaults(fn=_cmd_stats)
 
-    pl = sub.add_parser("plot", help="the paper's figures (learning curves, task sampling, per task) of a run")
+    pl = sub.add_parser("plot", help="the paper's figures (learning curves, task sampling, per task) of a run",
+                        description="Learning curves per variant (mean over seeds, 95 % interval, each seed "
+                                    "thin); task sampling and per-task curves per variant (seeds pooled) or for "
+                                    "one --member; every panel named by variant and seed.")
     pl.add_argument("run", help="a run folder")
     pl.add_argument("--out", default=None, help="figure folder (default: RUN/figures)")
-    pl.add_argument("--member", type=int, default=0, help="member for the per-member figures")
+    pl.add_argument("--member", type=int, default=None, metavar="N",
+                    help="task sampling and per-task figures of member N alone (default: per variant)")
+    pl.add_argument("--variant", action="append", default=None, metavar="NAME",
+                    help="only this variant in every figure (repeatable)")
     pl.set_defaults(fn=_cmd_plot)
 
     rb = sub.add_parser("robot", help="FIND on a robot: pi0.5 + VLM agent + residual learner (async)",

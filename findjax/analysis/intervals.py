@@ -33,3 +33,18 @@ def mean_ci95(x) -> tuple[float, float]:
     """``(mean, half-width of its 95 % interval)`` of a 1-D sample."""
     x = np.asarray(x, np.float64).ravel()
     return float(x.mean()), ci95(x)
+
+
+def nanmean_ci95(x, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and 95 % half-width along ``axis`` over the finite values only (a curve whose seeds start logging at
+    different points): the mean is NaN where no value is finite, the half-width where fewer than two are."""
+    x = np.moveaxis(np.asarray(x, np.float64), axis, 0)
+    ok = np.isfinite(x)
+    n = ok.sum(0)
+    xs = np.where(ok, x, 0.0)
+    mean = np.divide(xs.sum(0), n, out=np.full(n.shape, np.nan), where=n > 0)
+    dev = np.where(ok, x - mean, 0.0)
+    var = np.divide((dev ** 2).sum(0), n - 1, out=np.full(n.shape, np.nan), where=n > 1)
+    t = np.array([t95(int(k) - 1) if k > 1 else np.nan for k in np.ravel(n)]).reshape(n.shape)
+    half = np.where(n > 1, t * np.sqrt(var) / np.sqrt(np.maximum(n, 1)), np.nan)
+    return mean, half

@@ -14,8 +14,11 @@ Definitions:
   Its length is counted in episodes, in env steps (sum of ``steps``) and in seconds (``end_time`` of its last
   episode minus ``start_time`` of its first, or, without timestamps, steps x ``seconds_per_step``).
 - robot time: the seconds summed over workspaces (the paper's one robot ran 6 h).
+- a variant's seeds pooled: every seed's workspaces are workspaces of their own (counts and robot time add up,
+  the longest run is the longest of any seed's); the seeds' own intervention ratios give the spread over seeds.
 
-``python -m findjax.analysis.table1 RUN.npz`` prints the table for a run saved with these field names as arrays.
+``findjax stats RUN.npz`` prints the table for a run saved with these field names as arrays; ``findjax stats RUN``
+prints a run folder's, one line per variant (its seeds pooled) or per seed (:func:`study_stats`).
 """
 from __future__ import annotations
 
@@ -208,15 +211,98 @@ def stats_from_npz(path: str, seconds_per_step: float | None = None) -> Autonomy
     return autonomy_stats(flags, category, seconds_per_step=seconds_per_step, **kw)
 
 
-def stats_from_run(run_dir: str, member: int = 0) -> AutonomyStats:
-    """Table-1 statistics of one member of a ``findjax train`` run folder (its ``episodes/`` records)."""
+def _run_episodes(run_dir):
     from findjax.io import runs
 
-    ep = runs.load_episodes(run_dir)
-    sel = ep["member"] == member
-    if not sel.any():
-        raise ValueError(f"{run_dir}: no episodes of member {member}")
-    ctrl_dt = runs.read_config(run_dir)["train"]["sim"]["ctrl_dt"]
+    config = runs.read_config(run_dir)
+    return config, runs.load_episodes(run_dir)
+
+
+def _stats_of(ep: dict, member_ids, ctrl_dt: float) -> AutonomyStats:
+    """Pooled statistics of the members ``member_ids``: each member's workspaces count as workspaces of their own."""
+    sel = np.isin(ep["member"], list(member_ids))
     e = {k: v[sel] for k, v in ep.items()}
-    return autonomy_stats(e["intervention"].astype(bool), e["category"], workspace=e["workspace"],
-                          episode_index=e["step"], steps=e["steps"], seconds_per_step=ctrl_dt)
+    ws = e["member"].astype(np.int64) * (int(ep["workspace"].max(initial=0)) + 1) + e["workspace"]
+    return autonomy_stats(e["intervention"].astype(bool), e["category"], workspace=ws, episode_index=e["step"],
+                          steps=e["steps"], seconds_per_step=ctrl_dt)
+
+
+def stats_from_run(run_dir: str, member: int = 0) -> AutonomyStats:
+    """Table-1 statistics of one member of a ``findjax train`` run folder (its ``episodes/`` records); a member
+    the run does not hold raises SelectionError listing its members."""
+    from findjax.analysis.members import select
+
+    config, ep = _run_episodes(run_dir)
+    select(config["members"], member=[member], where=str(run_dir))
+    return _stats_of(ep, [member], config["train"]["sim"]["ctrl_dt"])
+
+
+def study_stats(run_dir: str, variant=None, member=None, per_seed: bool = False) -> list[dict]:
+    """Table 1 of a run per variant, its seeds pooled (or per seed with ``per_seed`` or ``member``).
+
+    Rows ``{"variant", "seeds", "members", "stats", "ratio_per_seed"}``, in the run's order; ``variant`` (names)
+    and ``member`` (indices) select, and a selection that matches nothing raises SelectionError listing what the
+    run holds. A pooled row's workspaces are every seed's; ``ratio_per_seed`` holds each seed's intervention
+    ratio (for the spread over seeds)."""
+    from findjax.analysis.members import select
+
+    config, ep = _run_episodes(run_dir)
+    chosen = select(config["members"], variant=variant, member=member, where=str(run_dir))
+    dt = config["train"]["sim"]["ctrl_dt"]
+    groups: list[list[dict]] = []
+    if per_seed or member is not None:
+        groups = [[m] for m in chosen]
+    else:
+        for m in chosen:
+            g = next((g for g in groups if g[0]["variant"] == m["variant"]), None)
+            if g is None:
+                groups.append([m])
+            else:
+                g.append(m)
+    rows = []
+    for g in groups:
+        ids = [m["member"] for m in g]
+        rows.append({"variant": g[0]["variant"], "seeds": [m["seed_index"] for m in g], "members": ids,
+                     "stats": _stats_of(ep, ids, dt),
+                     "ratio_per_seed": [_stats_of(ep, [i], dt).intervention_ratio for i in ids]})
+    return rows
+
+
+_SHORT_CATEGORIES = ("dropped", "hard to separate", "out of reach", "unstable")
+
+
+def format_study(rows: list[dict], paper: bool = True) -> str:
+    """Markdown table, one line per row of :func:`study_stats` naming its variant and seeds, and the paper's
+    Table 1 as the last line when ``paper``. A pooled line's ratio is over all its episodes; "over seeds" is the
+    mean of the seeds' ratios with the 95 % interval of that mean."""
+    from findjax.analysis.intervals import mean_ci95
+
+    head = (["variant", "seeds", "members", "workspaces", "robot time", "episodes", "without intervention",
+             "interventions"] + list(_SHORT_CATEGORIES)
+            + ["intervention ratio", "ratio over seeds (95 %)", "longest run", "longest (episodes)",
+               "longest (env steps)"])
+    lines = ["| " + " | ".join(head) + " |", "|---|---|---|" + "---:|" * (len(head) - 3)]
+    for r in rows:
+        st = r["stats"]
+        seeds = ", ".join(str(s) for s in r["seeds"])
+        over = "-"
+        if len(r["ratio_per_seed"]) > 1:
+            mean, half = mean_ci95(r["ratio_per_seed"])
+            over = f"{100 * mean:.2f}% +- {100 * half:.2f}"
+        cells = ([r["variant"], seeds + (" (pooled)" if len(r["seeds"]) > 1 else ""),
+                  ", ".join(str(i) for i in r["members"]), str(st.workspaces), _dur(st.robot_seconds),
+                  str(st.episodes), str(st.episodes_without_intervention), str(st.interventions)]
+                 + [str(c) for c in st.by_category]
+                 + [f"{100 * st.intervention_ratio:.2f}%", over, _dur(st.longest_run_seconds),
+                    str(st.longest_run_episodes), "-" if st.longest_run_steps is None else str(st.longest_run_steps)])
+        lines.append("| " + " | ".join(cells) + " |")
+    if paper:
+        p = PAPER_TABLE1
+        cells = (["paper (Table 1)", "-", "-", "1", f"{p['robot_hours']:g} h", str(p["episodes"]),
+                  str(p["episodes_without_intervention"]), str(p["interventions"])]
+                 + ["-" if c is None else str(c) for c in p["by_category"]]
+                 + [f"{100 * p['intervention_ratio']:.2f}%", "-", f"{p['longest_run_minutes']:g} min", "-", "-"])
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("categories: " + "; ".join(f"{a} = {b}" for a, b in zip(_SHORT_CATEGORIES, CATEGORIES)))
+    return "\n".join(lines)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from typing import Any, Mapping, NamedTuple
 
 import jax.numpy as jnp
@@ -137,6 +138,92 @@ def parse_overrides(items) -> dict:
             if not isinstance(d, dict):
                 raise ConfigError(f"override {item!r}: {p} is set both as a value and as a section")
         d[parts[-1]] = val
+    return out
+
+
+_VARIANT_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+
+
+def _split_top(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets, braces and double quotes; ValueError if they do not close."""
+    parts, depth, quoted, start, i = [], 0, False, 0, 0
+    while i < len(text):
+        ch = text[i]
+        if quoted:
+            if ch == "\\":
+                i += 1
+            elif ch == '"':
+                quoted = False
+        elif ch == '"':
+            quoted = True
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"{ch!r} without its opening bracket")
+        elif ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+        i += 1
+    if quoted or depth:
+        raise ValueError("a quote or bracket that does not close")
+    parts.append(text[start:])
+    return parts
+
+
+def parse_variants(items) -> dict | None:
+    """``["full", "no_gate:hparams.gate_on=0,loop.eps=0.1"]`` -> ``{name: nested overrides}`` (None without items).
+
+    A spec is ``NAME`` or ``NAME:SECTION.FIELD=VALUE,...``; values parse as JSON where they do, so a list value
+    keeps its commas (``gate_on=[0,1]``). Names are letters, digits and ``_ . + -``, unique, never empty; a field
+    set twice in one spec is refused. Every error is a :class:`ConfigError` that names the variant and shows the
+    whole spec."""
+    if not items:
+        return None
+    out: dict = {}
+    for item in items:
+        spec = str(item)
+        name, colon, rest = spec.partition(":")
+        name = name.strip()
+
+        def bad(what: str, name=name, spec=spec):
+            who = f"variant {name!r}" if name else "variant"
+            return ConfigError(f"{who} (--variant {spec!r}): {what}")
+
+        if not name:
+            raise bad("the name is empty (NAME or NAME:SECTION.FIELD=VALUE,...)")
+        if "=" in name:
+            raise bad(name="", what="no name before the overrides "
+                                    "(NAME:SECTION.FIELD=VALUE,..., e.g. no_gate:hparams.gate_on=0)")
+        if not _VARIANT_NAME.fullmatch(name):
+            raise bad("a name is letters, digits and _ . + - (starting with a letter, digit or _)")
+        if name in out:
+            raise bad(f"the name {name!r} is given twice (every variant needs its own name)")
+        if colon and not rest.strip():
+            raise bad("nothing after ':' (NAME:SECTION.FIELD=VALUE,...)")
+        try:
+            pieces = _split_top(rest) if colon else []
+        except ValueError as e:
+            raise bad(str(e)) from None
+        over: dict = {}
+        seen: set[str] = set()
+        for piece in pieces:
+            piece = piece.strip()
+            if not piece:
+                raise bad("an empty override between commas")
+            key = piece.split("=", 1)[0].strip()
+            if key in seen:
+                raise bad(f"{key} is set twice")
+            seen.add(key)
+            try:
+                over = merge(over, parse_overrides([piece]))
+            except ConfigError as e:
+                raise bad(str(e)) from None
+            if key.split(".")[0] not in ("hparams", "loop"):
+                raise bad(f"{key}: only hparams.* and loop.* values can differ between variants (the rest set "
+                          f"the one compiled program's shapes; give them with --set)")
+        out[name] = over
     return out
 
 
