@@ -160,7 +160,7 @@ def _cmd_stats(args) -> int:
 def _cmd_plot(args) -> int:
     from findjax.analysis import figures
     from findjax.analysis.members import SelectionError
-    from findjax.io.runs import RunFolderError, load_run
+    from findjax.io.runs import RunFolderError, jsonable, load_run
 
     try:
         run = load_run(args.run)
@@ -170,7 +170,7 @@ def _cmd_plot(args) -> int:
         return 2
     for p in paths:
         print(p)
-    print(json.dumps(figures.final_table(run, args.variant), indent=1))
+    print(json.dumps(jsonable(figures.final_table(run, args.variant)), indent=1, allow_nan=False))
     return 0
 
 

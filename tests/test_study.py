@@ -230,3 +230,61 @@ def test_plot_selection_out_of_range_is_one_line_and_writes_nothing(study, tmp_p
     for w in words:
         assert w in cap.err
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- a GPU sweep's run folder
+
+
+@pytest.fixture(scope="module")
+def gpu_sweep(tmp_path_factory):
+    """experiments/results/sweep1_h100.tgz: 4 variants x 2 seeds of 256 workspaces with evaluations (H100), the run
+    folder less its checkpoints, as `findjax sweep` wrote it."""
+    import pathlib
+    import tarfile
+
+    root = tmp_path_factory.mktemp("gpu_sweep")
+    src = pathlib.Path(__file__).parent.parent / "experiments" / "results" / "sweep1_h100.tgz"
+    with tarfile.open(src) as tf:
+        tf.extractall(root, members=[m for m in tf.getmembers() if "/checkpoints/" not in m.name], filter="data")
+    return root / "sweep"
+
+
+def test_a_gpu_sweep_reads_per_variant_with_the_seeds_interval(gpu_sweep, capsys):
+    import matplotlib.pyplot as plt
+
+    from findjax.analysis import figures
+    from findjax.analysis import table1 as S
+    from findjax.io.runs import load_run
+
+    run = load_run(gpu_sweep)
+    curves = figures.learning_curves(run)
+    assert list(curves) == ["sac", "lowent", "td3", "td3slow"]
+    evals = records(gpu_sweep / "evals.jsonl")
+    for v, c in curves.items():
+        assert c["seed_index"] == [0, 1]
+        for k, step in enumerate(c["online_steps"]):
+            ys = [r["mean_success"] for r in evals if r["variant"] == v and r["online_steps"] == step]
+            assert len(ys) == 2
+            assert c["eval_mean"][k] == pytest.approx(np.mean(ys))
+            assert c["eval_ci95"][k] == pytest.approx(t95(1) * np.std(ys, ddof=1) / 2 ** .5)
+    table = figures.final_table(run, ["td3"])
+    assert [(r["variant"], r["seed_index"]) for r in table] == [("td3", [0, 1])]
+    figs = dict(figures.draw(run, variant=["sac", "td3"]))
+    legend = [t.get_text() for t in figs["learning_curves.png"].axes[0].get_legend().get_texts()]
+    assert "td3 (seeds 0, 1; mean +- 95 % interval)" in legend and "sac, seed 1" in legend
+    assert not any(t.startswith("lowent") for t in legend)
+    assert sum(ax.get_title().endswith("td3, seeds 0, 1 pooled") for ax in figs["per_task.png"].axes) == 3
+    for f in figs.values():
+        plt.close(f)
+    rows = S.study_stats(str(gpu_sweep))
+    per = S.study_stats(str(gpu_sweep), per_seed=True)
+    assert [r["variant"] for r in rows] == ["sac", "lowent", "td3", "td3slow"] and len(per) == 8
+    for r in rows:
+        mine = [p["stats"] for p in per if p["variant"] == r["variant"]]
+        assert r["stats"].episodes == sum(m.episodes for m in mine) > 0
+        assert r["stats"].interventions == sum(m.interventions for m in mine)
+        assert r["stats"].workspaces == 512
+    assert cli.main(["stats", str(gpu_sweep), "--variant", "td3", "--no-paper"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| td3 |")][0]
+    mean, half = np.mean(rows[2]["ratio_per_seed"]), t95(1) * np.std(rows[2]["ratio_per_seed"], ddof=1) / 2 ** .5
+    assert f"| {100 * mean:.2f}% +- {100 * half:.2f} |" in line
