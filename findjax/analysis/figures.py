@@ -35,6 +35,11 @@ def learning_curves(run: dict, variant=None) -> dict[str, dict[str, np.ndarray]]
     interval over the seeds that have a value). Members of a variant share their schedules (one program)."""
     out = {}
     chosen = M.select(run["members"], variant=variant, where=run.get("path", "the run"))
+    if any("online_steps" not in run["metrics"][m["member"]] for m in chosen):
+        from findjax.io.runs import RunFolderError
+
+        raise RunFolderError(f"{run.get('path', 'the run')}: no metrics records yet (the run has finished no "
+                             f"chunk)")
     for v in M.variants(chosen):
         mine = [m for m in chosen if m["variant"] == v]
         idx = [m["member"] for m in mine]
@@ -115,8 +120,8 @@ def draw(run: dict, member=None, variant=None) -> list[tuple[str, object]]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = groups(run, member, variant)
     curves = learning_curves(run, variant)
+    rows = groups(run, member, variant)
     name = pathlib.Path(run.get("path", "run")).name
     figs = []
 
