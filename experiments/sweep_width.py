@@ -1,7 +1,7 @@
 """What "the same run" means for a sweep: one member's trained parameters and episode records in programs of
 different member counts, on the cpu preset (the README's numbers).
 
-    python experiments/sweep_width.py --chunks 3 --json experiments/results/sweep_width_cpu.json
+    python experiments/sweep_width.py --chunks 8 --json experiments/results/sweep_width_cpu.json
 
 Runs, without independent evaluation (only the training program is compared): the study ``a`` (defaults) and
 ``b`` (``hparams.gate_on=0``) x 2 seeds in one program (4 members); the same with the variants in the other order
@@ -37,7 +37,7 @@ def _rows(out: str, member: int) -> set[tuple]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--chunks", type=int, default=3)
+    p.add_argument("--chunks", type=int, default=8, help="chunks of 50 steps per run")
     p.add_argument("--json", default=None, help="write the comparison here")
     p.add_argument("--out", default=None, help="folder for the run folders (default: a temporary one)")
     a = p.parse_args(argv)
