@@ -42,12 +42,13 @@ def label(m: dict) -> str:
     return f"{m['variant']}, seed {m['seed_index']} (member {m['member']})"
 
 
-def select(members: Sequence[dict], variant: Iterable[str] | None = None, member: Iterable[int] | None = None,
+def select(members: Sequence[dict], variant: str | Iterable[str] | None = None,
+           member: int | Iterable[int] | None = None,
            where: str = "the run") -> list[dict]:
     """The members of the named variants and/or indices (both given: those in both), in the run's order.
     An unknown name or index, or an empty result, raises SelectionError naming it and listing what exists."""
-    variant = None if variant is None else list(variant)
-    member = None if member is None else list(member)
+    variant = None if variant is None else [variant] if isinstance(variant, str) else list(variant)
+    member = None if member is None else [member] if isinstance(member, int) else list(member)
     have = describe(members)
     if variant is not None:
         unknown = [v for v in variant if v not in variants(members)]
