@@ -237,13 +237,13 @@ def test_plot_selection_out_of_range_is_one_line_and_writes_nothing(study, tmp_p
 
 @pytest.fixture(scope="module")
 def gpu_sweep(tmp_path_factory):
-    """experiments/results/sweep1_h100.tgz: 4 variants x 2 seeds of 256 workspaces with evaluations (H100), the run
-    folder less its checkpoints, as `findjax sweep` wrote it."""
+    """tests/data/sweep1_h100.tgz: 4 variants x 2 seeds of 256 workspaces with evaluations (H100), the run folder
+    less its checkpoints, as `findjax sweep` wrote it."""
     import pathlib
     import tarfile
 
     root = tmp_path_factory.mktemp("gpu_sweep")
-    src = pathlib.Path(__file__).parent.parent / "experiments" / "results" / "sweep1_h100.tgz"
+    src = pathlib.Path(__file__).parent / "data" / "sweep1_h100.tgz"
     with tarfile.open(src) as tf:
         tf.extractall(root, members=[m for m in tf.getmembers() if "/checkpoints/" not in m.name], filter="data")
     return root / "sweep"
