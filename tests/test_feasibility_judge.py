@@ -97,6 +97,8 @@ def to_z(s, rng):
         z[L.FLAG[f"{p}_flat"]] = s["flat"][i]
         z[L.FLAG[f"{p}_reachable"]] = reach
         z[L.FLAG[f"{p}_at_rest"]] = s["rest"][i]
+        if loc == LODGED:  # flat: in the drawer; tilted: on the bowl's rim, out of the drawer's reach
+            z[L.CUBE_A_POS if p == "a" else L.CUBE_B_POS] = IN_DRAWER if s["flat"][i] else ON_BOWL_RIM
     m = s["mug"]
     z[L.MUG_ON_TREE] = m == MUG_TREE
     z[L.MUG_ON_TABLE] = m == MUG_UP
@@ -134,9 +136,15 @@ def base_flags(**over):
     for k, v in f.items():
         if k == "drawer_opening":
             z[L.DRAWER_OPENING] = v
+        elif k in ("a_pos", "b_pos"):
+            z[L.CUBE_A_POS if k == "a_pos" else L.CUBE_B_POS] = v
         else:
             z[L.FLAG[k]] = v
     return z
+
+
+IN_DRAWER = (0.60, 0.27, 0.07)  # a cube centre inside the drawer's box
+ON_BOWL_RIM = (0.45 + 0.087, -0.22, 0.05)  # a cube resting on the bowl's +x wall, far from the drawer
 
 
 def mask(*names):
@@ -188,8 +196,12 @@ SCENES = {
         mask("cube_into_bowl", "stack", "close_drawer", "hang_mug"),
     ),
     "cube_lodged_in_drawer": (  # at rest on no known support: the drawer is blocked; b alone cannot be stacked
-        base_flags(a_on_table=0, drawer_closed=0, drawer_opening=0.08),
+        base_flags(a_on_table=0, a_pos=IN_DRAWER, drawer_closed=0, drawer_opening=0.08),
         mask("cube_into_bowl", "close_drawer", "hang_mug"),
+    ),
+    "cube_on_bowl_rim": (  # on no known support but out of the drawer's reach: the drawer is free
+        base_flags(a_on_table=0, a_pos=ON_BOWL_RIM, drawer_closed=0, drawer_opening=0.08),
+        mask("cube_into_bowl", "open_drawer", "close_drawer", "hang_mug"),
     ),
     "cube_on_edge": (  # a cube not on a face can't be grasped from the top, nor serve as a base
         base_flags(a_flat=0),
@@ -218,7 +230,9 @@ def test_feasibility_batched_vmap_nan_and_shape():
     np.testing.assert_array_equal(np.asarray(feas(jnp.asarray(zs))), want)
     np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(F.feasibility))(jnp.asarray(zs))), want)
     # extra leading axes
-    np.testing.assert_array_equal(np.asarray(feas(jnp.asarray(zs.reshape(2, -1, L.Z_SIZE)))), want.reshape(2, -1, 8))
+    even = len(zs) // 2 * 2
+    np.testing.assert_array_equal(np.asarray(feas(jnp.asarray(zs[:even].reshape(2, -1, L.Z_SIZE)))),
+                                  want[:even].reshape(2, -1, 8))
     bad = zs[0].copy()
     bad[L.MUG_POS.start] = np.nan  # a NaN anywhere, even in a pose: no task is feasible
     assert not np.asarray(feas(jnp.asarray(bad))).any()
@@ -261,8 +275,12 @@ def test_judge_cases():
     assert not _j(opened, opened, "open_drawer")
     assert _j(half, d, "close_drawer") and _j(opened, d, "close_drawer")
     assert not _j(d, d, "close_drawer")
-    lodged_closed = base_flags(a_on_table=0)
+    lodged_closed = base_flags(a_on_table=0, a_pos=IN_DRAWER)
     assert not _j(opened, lodged_closed, "close_drawer")  # a cube caught in the drawer
+    rim_open = base_flags(a_on_table=0, a_pos=ON_BOWL_RIM, drawer_closed=0, drawer_open=1, drawer_opening=0.2)
+    rim_closed = base_flags(a_on_table=0, a_pos=ON_BOWL_RIM)
+    assert _j(rim_open, rim_closed, "close_drawer")  # a cube on the bowl's rim is not in the drawer
+    assert _j(rim_closed, rim_open, "open_drawer")
     tree = base_flags(mug_on_table=0, mug_on_tree=1)
     assert _j(d, tree, "hang_mug")
     assert not _j(d, base_flags(mug_on_table=0, mug_on_tree=1, mug_grasped=1), "hang_mug")

@@ -1,6 +1,7 @@
 """Feasibility F(z): which of the eight tasks can start from a scene, as a vectorised, jittable boolean mask.
 
-F reads only the scene-state vector z (layout in ``findjax.sim.scene``). The simulator (or a robot's
+F reads only the scene-state vector z (layout in ``findjax.sim.scene``): the relation flags, and the cubes' positions
+for whether a cube lies where the drawer moves. The simulator (or a robot's
 perception) computes the 0/1 relation flags with its own geometric thresholds (``findjax.sim.workspace.Thresholds``);
 here they are combined into predicates. A flag counts as set when its value is > 0.5. The drawer uses the
 simulator's two flags ``drawer_open`` (opening >= open threshold) and ``drawer_closed`` (opening <= closed
@@ -18,7 +19,7 @@ Building blocks, for a cube c whose other cube is o (the same definitions serve 
 | placed_out(c)  | (c_on_table or c_on_cabinet) & ~c_in_bowl | rests on a flat support outside the bowl |
 | top(c)         | pickable(c) & (placed_out(c) or c_in_bowl) | may be the upper cube of a stack (a cube in the bowl may) |
 | base(c)        | pickable(c) & placed_out(c) | may be the lower cube of a stack (not in the bowl: its curved floor) |
-| lodged(c)      | settled(c) & ~(c_on_table or c_on_cabinet or c_in_bowl or c_on_o) | at rest on none of the known supports: in or against the drawer, or leaning on another object; treated as possibly in the drawer's way (conservative) |
+| lodged(c)      | settled(c) & ~(c_on_table or c_on_cabinet or c_in_bowl or c_on_o) & c_pos in the drawer's reach | at rest on none of the known supports, inside the box the drawer sweeps (``scene.DRAWER_REACH_LO/HI``): in or against the drawer; a cube on the bowl's rim or leaning elsewhere is not in its way |
 | blocked        | lodged(a) or lodged(b) | a cube may be in the drawer's way |
 | no_stack       | ~a_on_b & ~b_on_a | neither cube on the other |
 | mug_avail      | mug_at_rest & ~mug_grasped & ~mug_off_table & mug_reachable | |
@@ -137,7 +138,10 @@ def scene(z: jax.Array) -> Scene:
     placed_out = (on_table | on_cabinet) & ~in_bowl
     top = pickable & (placed_out | in_bowl)
     base = pickable & placed_out
-    lodged = settled & ~(on_table | on_cabinet | in_bowl | on_other)
+    cube_pos = jnp.stack([z[..., L.CUBE_A_POS], z[..., L.CUBE_B_POS]], axis=-2)  # [..., 2, 3]
+    in_reach = jnp.all((cube_pos >= jnp.asarray(L.DRAWER_REACH_LO)) & (cube_pos <= jnp.asarray(L.DRAWER_REACH_HI)),
+                       axis=-1)
+    lodged = settled & ~(on_table | on_cabinet | in_bowl | on_other) & in_reach
     no_stack = ~jnp.any(on_other, axis=-1)
     blocked = jnp.any(lodged, axis=-1)
 

@@ -56,6 +56,12 @@ DRAWER_OPENING = 21
 GRIPPER_OPENING = 22
 EE_POS = slice(23, 26)
 
+# the drawer's reach (world frame, metres): the cabinet's footprint extended towards the robot (-x) by the drawer's
+# travel, its front and handle, widened by a cube's half size; only a cube whose centre lies in this box can be in
+# the drawer's way (feasibility's ``lodged``)
+DRAWER_REACH_LO = (0.29, 0.135, -0.05)
+DRAWER_REACH_HI = (0.80, 0.405, 0.20)
+
 FLAG_NAMES = (
     "a_in_bowl", "b_in_bowl", "a_on_b", "b_on_a", "mug_on_tree", "mug_upright",
     "a_reachable", "b_reachable", "mug_reachable", "a_on_table", "b_on_table", "mug_on_table",
