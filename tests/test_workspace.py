@@ -205,6 +205,21 @@ def test_bad_actions_are_clamped_never_nan(sim):
     check_action(np.asarray(good))
 
 
+def test_quaternion_with_overflowing_norm_is_scaled_and_counted(sim):
+    """(3e38, 3e38, 0, 0) has a float32 norm of inf: it is normalised after scaling (not turned into a zero
+    quaternion) and counted as a clamped action; an ordinary unnormalised quaternion is not counted."""
+    states = sim.init(_layouts("both_table", 0.0))
+    s0 = jax.tree.map(lambda x: x[0], states)
+    sanitize = jax.jit(sim.ws.sanitize)
+    huge = s0.last_action.at[3:7].set(jnp.array([3e38, 3e38, 0.0, 0.0]))
+    a, n_bad = sanitize(s0, huge)
+    np.testing.assert_allclose(np.asarray(a[3:7]), [2 ** -0.5, 2 ** -0.5, 0.0, 0.0], rtol=1e-6)
+    assert int(n_bad) == 1
+    a, n_bad = sanitize(s0, s0.last_action.at[3:7].set(jnp.array([0.0, 0.0, 3.0, 4.0])))
+    np.testing.assert_allclose(np.asarray(a[3:7]), [0.0, 0.0, 0.6, 0.8], rtol=1e-6)
+    assert int(n_bad) == 0
+
+
 def test_exploding_physics_is_caught_and_undone(sim):
     states = sim.init(_layouts("both_table", 0.0))
     qvel = states.data.qvel.at[1, 10].set(1e7)  # cube a flung absurdly fast in workspace 1

@@ -14,6 +14,7 @@ target is approached at a bounded speed rather than jumped to.
 Bad input, documented clamps (never a NaN in the state):
 - any non-finite action entry: the whole action is replaced by the last valid one (hold), ``bad_action`` counts it;
 - a quaternion of (near) zero norm: the current hand orientation is kept, ``bad_action`` counts it;
+- a quaternion whose float32 norm overflows: normalised after scaling by its largest entry, ``bad_action`` counts it;
 - positions are clipped to the workspace box, the gripper command to [0, 1], quaternions renormalised.
 Host code that wants an exception instead calls ``check_action`` first.
 
@@ -248,13 +249,19 @@ class Workspace:
         """Documented clamps for bad input (see module docstring). Returns (action, n_bad)."""
         finite = jnp.all(jnp.isfinite(action))
         a = jnp.where(finite, action, state.last_action)
-        qn = jnp.linalg.norm(a[3:7])
+        q = a[3:7]
+        q_max = jnp.max(jnp.abs(q))
+        # scaled first, so the norm of a huge quaternion does not overflow; by 1/sqrt twice, as 1/q_max of a huge
+        # q_max is a denormal that XLA:CPU flushes to zero
+        r = jax.lax.rsqrt(jnp.maximum(q_max, 1e-30))
+        qs = q * r * r
         cur_q = state.data.xquat[self.hand_body]
-        zero_q = qn < 1e-6
-        quat = jnp.where(zero_q, cur_q, a[3:7] / jnp.maximum(qn, 1e-9))
+        zero_q = q_max * jnp.linalg.norm(qs) < 1e-6
+        overflow = ~jnp.isfinite(jnp.linalg.norm(q)) & finite
+        quat = jnp.where(zero_q, cur_q, qs / jnp.maximum(jnp.linalg.norm(qs), 1e-9))
         pos = jnp.clip(a[:3], self.ee_low, self.ee_high)
         g = jnp.clip(a[7:8], 0.0, 1.0)
-        n_bad = (~finite).astype(jnp.int32) + zero_q.astype(jnp.int32)
+        n_bad = (~finite).astype(jnp.int32) + (zero_q | overflow).astype(jnp.int32)
         return jnp.concatenate([pos, quat, g]), n_bad
 
     def ik_targets(self, d: mjx.Data, action: jax.Array) -> jax.Array:
