@@ -92,6 +92,21 @@ def test_act_at_init_executes_the_base(sim_policy):
     np.testing.assert_allclose(info.a_comb[1::2], base[1::2], atol=1e-7)
 
 
+def test_zero_residual_is_never_counted_accepted(sim_policy):
+    """Where the residual is exactly zero (``residual_scale = 0``, or the actor's mean at init) the jitted policy
+    executes the base and does not count the gate open, even where renormalising the base's quaternion moves
+    a_comb by a rounding error and the critic's two values differ in their last bits."""
+    cfg, learner, hp, state, act = sim_policy
+    z, proprio, task, base = _sim_inputs(64)
+    q = jax.random.normal(jax.random.PRNGKey(3), (64, 4))
+    base = base.at[:, 3:7].set(q / jnp.linalg.norm(q, axis=-1, keepdims=True))
+    for explore, scale in ((True, 0.0), (False, 0.1)):
+        a, info = act(state.params, z, proprio, task, base, jax.random.PRNGKey(2),
+                      hp._replace(residual_scale=jnp.float32(scale)), explore)
+        assert int(np.sum(info.accepted)) == 0
+        np.testing.assert_array_equal(a, base)
+
+
 def test_gate_follows_the_critic(sim_policy):
     """With every head Q(x, a) = gripper command (a linear stand-in critic), a residual that opens the gripper is
     accepted and one that closes it is rejected; gate off executes both."""

@@ -8,6 +8,8 @@
 - ``a_comb = clip(a_base + residual_scale * delta_range * u, low, high)`` (quaternion renormalised for ``ee_pose``).
 - gate: execute ``a_comb`` where ``meanQ(x, a_comb) - meanQ(x, a_base) > gate_delta``, else ``a_base``;
   ``hparams.gate_on = 0`` executes ``a_comb`` always. ``residual_scale``, ``gate_delta``, ``gate_on`` are traced.
+  Where the residual ``residual_scale * delta_range * u`` is exactly zero, ``a_base`` is executed and ``accepted``
+  is False.
 
 Works on any leading batch shape of ``obs`` / ``a_base`` (the learner's networks broadcast); pure and jittable.
 """
@@ -52,7 +54,12 @@ def make_residual_policy(learner: Learner) -> ResidualPolicy:
         explore = jnp.asarray(explore, bool)
         u = jnp.where(explore[..., None] if explore.ndim else explore, u_sample, jnp.tanh(mean))
         a_comb = learner.combine(a_base, u, hparams.residual_scale)
-        a_exec, accepted, q_comb, q_base = gate(params, x, a_base, a_comb, hparams.gate_delta, hparams.gate_on)
+        _, accepted, q_comb, q_base = gate(params, x, a_base, a_comb, hparams.gate_delta, hparams.gate_on)
+        # a residual that is exactly zero executes the base and opens no gate (renormalising a_comb's quaternion
+        # can move it by a rounding error, which the critic's two values then differ by)
+        dr = jnp.asarray(learner.cfg.action_space.delta_range, jnp.float32)
+        accepted = accepted & jnp.any(hparams.residual_scale * dr * u != 0, axis=-1)
+        a_exec = jnp.where(accepted[..., None], a_comb, a_base)
         return a_exec, ActInfo(a_comb, u, accepted, q_comb, q_base)
 
     return ResidualPolicy(act, gate)
