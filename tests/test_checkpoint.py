@@ -213,3 +213,34 @@ def test_half_written_checkpoint_is_ignored(tmp_path):
     assert r.step == 1 and not tmp.exists()
     np.testing.assert_array_equal(r.tree["x"], np.arange(3))
     assert zipfile.is_zipfile(m.path(1))
+
+
+def _flip_a_data_byte(path):
+    """Corrupt one byte inside the first leaf's data (the zip's CRC no longer matches): "Bad CRC-32" on read."""
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("leaf_00000.npy")
+    at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size - 1
+    raw[at] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def test_restore_falls_back_from_a_bad_crc_naming_the_skipped_file(tmp_path):
+    m = C.CheckpointManager(tmp_path / "ck", keep=None)
+    assert not (tmp_path / "ck").exists()  # created by the first save, not by the manager
+    for s in (1, 2, 3):
+        m.save(s, {"x": np.full(4, s, np.float32)})
+    _flip_a_data_byte(m.path(3))
+    r = m.restore()
+    assert r.step == 2 and len(r.skipped) == 1 and r.skipped[0].startswith("ckpt_0000000003.npz (")
+    assert "CRC" in r.skipped[0]
+    np.testing.assert_array_equal(r.tree["x"], np.full(4, 2, np.float32))
+    with pytest.raises(C.CheckpointError, match="CRC"):  # asked for by step: no fallback
+        m.restore(3)
+    # every file unreadable: named, not "no checkpoint"
+    _flip_a_data_byte(m.path(2))
+    m.path(1).write_bytes(b"not a zip")
+    with pytest.raises(C.CheckpointError, match=r"3 checkpoint file\(s\), none readable: ckpt_0000000003"):
+        m.restore()
+    with pytest.raises(C.CheckpointError, match="no checkpoint file"):
+        C.CheckpointManager(tmp_path / "empty").restore()

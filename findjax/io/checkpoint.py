@@ -31,6 +31,7 @@ import os
 import re
 
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -56,10 +57,19 @@ class CheckpointError(ValueError):
     """A checkpoint cannot be written or does not match what is asked of it (names the file and leaf path)."""
 
 
+class _UnreadableCheckpoint(CheckpointError):
+    """The file itself cannot be read whole (truncated, bad CRC, not a findjax checkpoint); ``reason`` says how."""
+
+    def __init__(self, file, reason: str):
+        super().__init__(f"{file}: {reason}")
+        self.reason = reason
+
+
 class Restored(NamedTuple):
     step: int
     tree: Any
     meta: dict
+    skipped: tuple = ()  # newer checkpoint files that could not be read, "name (why)"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -230,9 +240,9 @@ def _member(npz, key: str, file: str, path: str | None):
     try:
         return npz[key]
     except KeyError as e:
-        raise CheckpointError(f"{file}: array {key} for leaf {path} is missing") from e
-    except (ValueError, OSError, zipfile.BadZipFile) as e:
-        raise CheckpointError(f"{file}: array {key} for leaf {path} is unreadable: {e}") from e
+        raise _UnreadableCheckpoint(file, f"array {key} for leaf {path} is missing") from e
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as e:
+        raise _UnreadableCheckpoint(file, f"array {key} for leaf {path} is unreadable: {e}") from e
 
 
 def _build(node: dict, npz, file: str):
@@ -290,19 +300,20 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict | None = None
 
 def _open(path: Path):
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
+        raise _UnreadableCheckpoint(path, "no such checkpoint")
     try:
         npz = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
-        raise CheckpointError(f"{path}: not a readable .npz checkpoint ({e})") from e
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as e:
+        raise _UnreadableCheckpoint(path, f"not a readable .npz checkpoint ({e})") from e
     if not hasattr(npz, "files") or _MANIFEST not in npz.files:
-        raise CheckpointError(f"{path}: no {_MANIFEST} member (not a findjax checkpoint)")
+        raise _UnreadableCheckpoint(path, f"no {_MANIFEST} member (not a findjax checkpoint)")
     try:
         manifest = json.loads(bytes(npz[_MANIFEST]).decode("utf-8"))
-    except (ValueError, UnicodeDecodeError, OSError, zipfile.BadZipFile) as e:
-        raise CheckpointError(f"{path}: unreadable manifest ({e})") from e
+    except (ValueError, UnicodeDecodeError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as e:
+        raise _UnreadableCheckpoint(path, f"unreadable manifest ({e})") from e
     if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise CheckpointError(f"{path}: unknown format {manifest.get('format')!r} v{manifest.get('version')!r}")
+        raise _UnreadableCheckpoint(path, f"unknown format {manifest.get('format')!r} "
+                                          f"v{manifest.get('version')!r}")
     return npz, manifest
 
 
@@ -427,7 +438,9 @@ class CheckpointManager:
     """Checkpoints of one run in ``directory`` as ``{prefix}_{step:010d}.npz``, keeping the newest ``keep``.
 
     Only completed files count: temporary files of an interrupted save are ignored and removed on start, and a
-    file that cannot be opened is skipped by :meth:`latest` (with ``valid_only=True``).
+    file that cannot be opened is skipped by :meth:`latest` (with ``valid_only=True``). :meth:`restore` without a
+    step falls back from a file that cannot be read (e.g. a bad CRC in one leaf) to the next older one, naming the
+    files it skipped. The folder is created by the first :meth:`save`, not before.
     """
 
     def __init__(self, directory: str | os.PathLike, keep: int | None = 3, prefix: str = "ckpt"):
@@ -439,7 +452,6 @@ class CheckpointManager:
         self.keep = keep
         self.prefix = prefix
         self._re = re.compile(rf"{re.escape(prefix)}_(\d+)\.npz")
-        self.directory.mkdir(parents=True, exist_ok=True)
         for p in self.directory.glob(f".{prefix}_*.npz.tmp-*"):
             try:
                 p.unlink()
@@ -450,6 +462,9 @@ class CheckpointManager:
         return self.directory / f"{self.prefix}_{int(step):010d}.npz"
 
     def steps(self) -> list[int]:
+        """Steps of every checkpoint file in the folder, readable or not, oldest first."""
+        if not self.directory.is_dir():
+            return []
         out = []
         for p in self.directory.iterdir():
             m = self._re.fullmatch(p.name)
@@ -480,6 +495,7 @@ class CheckpointManager:
             raise ValueError(f"step must be >= 0, got {step}")
         meta = dict(meta or {})
         meta["step"] = int(step)
+        self.directory.mkdir(parents=True, exist_ok=True)
         p = save_checkpoint(self.path(step), tree, meta)
         if self.keep is not None:
             for s in self.steps()[: -self.keep]:
@@ -490,10 +506,22 @@ class CheckpointManager:
         return p
 
     def restore(self, step: int | None = None, like: Any = None) -> Restored:
-        """``Restored(step, tree, meta)`` of ``step`` (default: :meth:`latest`)."""
-        if step is None:
-            step = self.latest()
-            if step is None:
-                raise CheckpointError(f"{self.directory}: no checkpoint to restore")
-        tree, meta = load_checkpoint(self.path(step), like=like)
-        return Restored(int(step), tree, meta)
+        """``Restored(step, tree, meta, skipped)`` of ``step``; without a step, of the newest checkpoint that
+        reads whole, ``skipped`` naming the newer files that did not. A ``like`` mismatch is not skipped: it is
+        the caller's template, not the file, that differs."""
+        if step is not None:
+            tree, meta = load_checkpoint(self.path(step), like=like)
+            return Restored(int(step), tree, meta)
+        found = self.steps()
+        if not found:
+            raise CheckpointError(f"{self.directory}: no checkpoint file to restore")
+        skipped = []
+        for s in reversed(found):
+            try:
+                tree, meta = load_checkpoint(self.path(s), like=like)
+            except _UnreadableCheckpoint as e:
+                skipped.append(f"{self.path(s).name} ({e.reason})")
+                continue
+            return Restored(int(s), tree, meta, tuple(skipped))
+        raise CheckpointError(f"{self.directory}: {len(found)} checkpoint file(s), none readable: "
+                              f"{'; '.join(skipped)}")
