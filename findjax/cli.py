@@ -3,6 +3,8 @@ option and its parsing lives here."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import sys
@@ -19,12 +21,23 @@ import findjax  # noqa: F401,E402  (sets the CPU XLA flag before jax starts)
 def _train_overrides(args) -> dict:
     from findjax.train.config import merge, parse_overrides
 
+    from findjax.train.config import ConfigError
+
     over: dict = {}
     if args.config:
-        with open(args.config) as f:
-            over = json.load(f)
+        try:
+            with open(args.config) as f:
+                over = json.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"--config {args.config}: no such file") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"--config {args.config}: cannot be read ({e})") from None
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--config {args.config}: not valid JSON (line {e.lineno}, column {e.colno}: "
+                              f"{e.msg}); expected {{\"section\": {{\"field\": value}}}}") from None
         if not isinstance(over, dict):
-            raise SystemExit(f"--config {args.config}: a JSON object of sections expected")
+            raise ConfigError(f"--config {args.config}: a JSON object of sections expected, e.g. "
+                              f"{{\"train\": {{\"num_workspaces\": 8}}}}")
     over = merge(over, parse_overrides(args.set))
     for flag, key in (("chunks", "chunks"), ("seeds", "seeds"), ("seed", "seed")):
         v = getattr(args, flag, None)
@@ -48,28 +61,57 @@ def _parse_variants(items) -> dict | None:
 
 def _cmd_train(args) -> int:
     from findjax.train import run
-    from findjax.train.config import ConfigError
 
-    try:
-        res = run.run(preset=args.preset, overrides=_train_overrides(args), out=args.out,
-                      variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume,
-                      deadline=None if args.time_budget is None else _T0 + args.time_budget,
-                      final_reserve_s=args.final_reserve)
-    except ConfigError as e:
-        print(f"findjax {args.cmd}: configuration error: {e}", file=sys.stderr)
-        return 2
+    if args.fresh and not args.resume:
+        raise _UsageError("--fresh goes with --resume (a new run starts fresh anyway)")
+    res = run.run(preset=args.preset, overrides=_train_overrides(args), out=args.out,
+                  variants=_parse_variants(getattr(args, "variant", None)), resume=args.resume,
+                  deadline=None if args.time_budget is None else _T0 + args.time_budget,
+                  final_reserve_s=args.final_reserve, fresh=args.fresh)
     res.pop("state", None)
-    print(json.dumps({k: res[k] for k in ("run", "chunks_done", "stopped_by_budget", "last_eval", "final_eval",
-                                          "wall_s_this_process")}, indent=1))
+    print(train_summary(res))
     return 0
+
+
+def _mean_success(records) -> float | None:
+    vals = [r["mean_success"] for r in records or [] if r.get("mean_success") is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def train_summary(summary: dict) -> str:
+    """A few lines for a person at the end of ``findjax train``: success before and after, the run folder, the
+    next commands. The whole record stays in the run's summary.json."""
+    from findjax.io import runs
+
+    out = summary["run"]
+    before = _mean_success([e for e in runs.read_evals(out) if e.get("online_steps") == 0])
+    fe = summary.get("final_eval")
+    after, how = ((_mean_success(fe["members"]), f"final evaluation, {fe['rollouts_per_task']} episodes per task")
+                  if fe else (_mean_success(summary.get("last_eval")), "last evaluation"))
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    steps = (summary.get("last_metrics") or [{}])[0].get("online_steps")
+    lines = [f"run folder: {out} ({summary['chunks_done']} chunks"
+             + (f", {steps} online steps per member" if steps else "")
+             + (", stopped by --time-budget: --resume continues" if summary.get("stopped_by_budget") else "")
+             + (", already finished" if summary.get("already_finished") else "") + ")",
+             f"mean success over the 8 tasks (oracle judge, fresh layouts): base policy {fmt(before)} -> "
+             f"trained {fmt(after)} ({how})",
+             "next:",
+             f"  findjax plot {out}        the paper's figures (learning curves, task sampling, per task)",
+             f"  findjax stats {out}       autonomy statistics (the paper's Table 1)",
+             f"  findjax notebook {out}    the analysis notebook on this run",
+             f"every figure of the run: {os.path.join(out, 'summary.json')}"]
+    return "\n".join(lines)
 
 
 def _cmd_eval(args) -> int:
     from findjax.train import run as run_mod
 
+    from findjax.io.runs import jsonable
+
     res = run_mod.evaluate_checkpoint(args.run, step=args.step, rollouts=args.rollouts, seed=args.seed,
                                       overrides=args.set)
-    print(json.dumps(res, indent=1))
+    print(json.dumps(jsonable(res), indent=1, allow_nan=False))
     return 0
 
 
@@ -83,7 +125,10 @@ def _train_args(t, out):
     t.add_argument("--seeds", type=int, default=None, help="seeds, vmapped in one program (run.seeds)")
     t.add_argument("--seed", type=int, default=None, help="first seed (run.seed)")
     t.add_argument("--out", default=out, help="run folder")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest readable "
+                                                         "checkpoint (a finished run is left as it is)")
+    t.add_argument("--fresh", action="store_true", help="with --resume: start the run again from step 0 when no "
+                                                        "checkpoint can be read (else --resume stops)")
     t.add_argument("--time-budget", type=float, default=None, metavar="S",
                    help="wall-clock seconds for this process: no chunk starts that would pass it (less "
                         "--final-reserve); the final evaluation still runs and the run stays resumable")
@@ -154,12 +199,12 @@ def _cmd_stats(args) -> int:
 
 def _cmd_plot(args) -> int:
     from findjax.analysis import figures
-    from findjax.io.runs import load_run
+    from findjax.io.runs import jsonable, load_run
 
     run = load_run(args.run)
     for p in figures.plot_run(run, args.out, member=args.member):
         print(p)
-    print(json.dumps(figures.final_table(run), indent=1))
+    print(json.dumps(jsonable(figures.final_table(run)), indent=1, allow_nan=False))  # strict JSON: NaN -> null
     return 0
 
 
@@ -273,19 +318,26 @@ def _cmd_vlm_dataset(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="findjax", description="FIND in MJX: agentic reset-free residual RL, batched.")
     sub = p.add_subparsers(dest="cmd", required=True)
+    sim = argparse.ArgumentParser(add_help=False)  # options of every command that compiles simulator programs
+    sim.add_argument("--no-compile-cache", action="store_true",
+                     help="do not use JAX's persistent compilation cache ($FINDJAX_CACHE_DIR/jax, default "
+                          "~/.cache/findjax/jax), which lets a second run of the same shapes start in seconds")
+    sim.add_argument("--show-xla-log", action="store_true",
+                     help="show XLA's compile messages on the terminal (default there: written to a log file "
+                          "under $FINDJAX_CACHE_DIR/logs)")
 
-    t = sub.add_parser("train", help="FIND training (fused jitted loop); the default is a small CPU run")
+    t = sub.add_parser("train", parents=[sim], help="FIND training (fused jitted loop); the default is a small CPU run")
     _train_args(t, "runs/train")
     t.set_defaults(fn=_cmd_train)
 
-    sw = sub.add_parser("sweep", help="several variants x seeds of traced values in one vmapped training program")
+    sw = sub.add_parser("sweep", parents=[sim], help="several variants x seeds of traced values in one vmapped training program")
     _train_args(sw, "runs/sweep")
     sw.add_argument("--variant", action="append", required=True, metavar="NAME[:SECTION.FIELD=VALUE,...]",
                     help="e.g. --variant full --variant no_curriculum:loop.use_curriculum=0 "
                          "--variant no_gate:hparams.gate_on=0 (only hparams.* and loop.* may differ)")
     sw.set_defaults(fn=_cmd_train)
 
-    ev = sub.add_parser("eval", help="independent evaluation of a run's checkpoint (oracle judge, fresh layouts)")
+    ev = sub.add_parser("eval", parents=[sim], help="independent evaluation of a run's checkpoint (oracle judge, fresh layouts)")
     ev.add_argument("run", help="a run folder")
     ev.add_argument("--step", type=int, default=None, help="checkpoint (chunk) to load; default the latest")
     ev.add_argument("--rollouts", type=int, default=None, help="episodes per task (default: the run's)")
@@ -296,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "hparams.* and loop.* only (repeatable)")
     ev.set_defaults(fn=_cmd_eval)
 
-    r = sub.add_parser("rollout", help="short batched rollout of the workspace: throughput + a rendered clip")
+    r = sub.add_parser("rollout", parents=[sim], help="short batched rollout of the workspace: throughput + a rendered clip")
     r.add_argument("--workspaces", type=int, default=8, help="workspaces stepped at once")
     r.add_argument("--steps", type=int, default=150, help="control steps per timed call (20 ms each)")
     r.add_argument("--seed", type=int, default=0, help="seed of the layouts")
@@ -306,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from findjax.tasks import TIME_LIMIT
 
-    d = sub.add_parser("demos", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
+    d = sub.add_parser("demos", parents=[sim], help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
     d.add_argument("--episodes-per-task", type=int, default=50, help="episodes per task (paper: 50)")
     d.add_argument("--out", required=True, help="dataset root directory")
     d.add_argument("--seed", type=int, default=0, help="seed of the layouts")
@@ -332,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--member", type=int, default=0, help="member for the per-member figures")
     pl.set_defaults(fn=_cmd_plot)
 
-    rb = sub.add_parser("robot", help="FIND on a robot: pi0.5 + VLM agent + residual learner (async)",
+    rb = sub.add_parser("robot", parents=[sim], help="FIND on a robot: pi0.5 + VLM agent + residual learner (async)",
                         description="FIND's loop on a robot (a real Franka, or --sim for one simulated "
                                     "workspace): pi0.5 over openpi's protocol, a VLM agent over an "
                                     "OpenAI-compatible API, the residual learner in its own thread.")
@@ -351,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default=None, help="write the full results (per item) as JSON")
     e.set_defaults(fn=_cmd_vlm_eval)
 
-    vd = sub.add_parser("vlm-dataset", help="render a labelled VLM set from simulation (oracle labels)")
+    vd = sub.add_parser("vlm-dataset", parents=[sim], help="render a labelled VLM set from simulation (oracle labels)")
     vd.add_argument("--out", default="runs/vlm_set", help="output folder")
     vd.add_argument("--scenes", type=int, default=64, help="scenes for the selection protocol")
     vd.add_argument("--pairs-per-task", type=int, default=8, help="(pre, post) pairs per task for the judge protocol")
@@ -359,13 +411,138 @@ def build_parser() -> argparse.ArgumentParser:
     vd.add_argument("--seed", type=int, default=0, help="seed of the layouts")
     vd.add_argument("--overwrite", action="store_true", help="replace an existing set at --out")
     vd.set_defaults(fn=_cmd_vlm_dataset)
+
+    nb = sub.add_parser("notebook", help="open the analysis notebook (figures, final table, Table 1) on a run")
+    nb.add_argument("run", nargs="?", default="runs/train", help="a run folder (default runs/train)")
+    nb.add_argument("--app", choices=("lab", "notebook"), default="lab", help="JupyterLab or the classic notebook")
+    nb.add_argument("--dry-run", action="store_true", help="print the command instead of starting it")
+    nb.set_defaults(fn=_cmd_notebook)
     return p
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# notebook
+# ---------------------------------------------------------------------------------------------------------------
+def notebook_path():
+    """The analysis notebook of the source checkout (it is not in the wheel), or None."""
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[1] / "notebooks" / "analysis.ipynb"
+    return p if p.is_file() else None
+
+
+def _cmd_notebook(args) -> int:
+    import importlib.util
+    import shlex
+    import subprocess
+
+    from findjax.io.runs import require_run
+
+    run = require_run(args.run).resolve()
+    nb = notebook_path()
+    if nb is None:
+        raise _UsageError("the analysis notebook ships with the source checkout (notebooks/analysis.ipynb), not "
+                          "the wheel: clone the repository and install it with pip install -e .")
+    cmd = [sys.executable, "-m", "jupyter", args.app, str(nb)]
+    if args.dry_run:
+        print(f"FINDJAX_RUN={shlex.quote(str(run))} {shlex.join(cmd)}")
+        return 0
+    if importlib.util.find_spec("jupyterlab" if args.app == "lab" else "notebook") is None:
+        raise _UsageError(f"jupyter {args.app} is not installed: pip install "
+                          f"{'jupyterlab' if args.app == 'lab' else 'notebook'} (or pass --app)")
+    return subprocess.call(cmd, env={**os.environ, "FINDJAX_RUN": str(run)})
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# errors, the compilation cache, XLA's messages
+# ---------------------------------------------------------------------------------------------------------------
+class _UsageError(Exception):
+    """A mistake on the command line: one line, exit status 2."""
+
+
+def _user_errors() -> tuple:
+    """Errors that name a file or field a user gave: reported as one line, exit status 2."""
+    from findjax.io.checkpoint import CheckpointError
+    from findjax.io.lerobot import LeRobotFormatError
+    from findjax.io.runs import RunFolderError
+    from findjax.train.config import ConfigError
+
+    return (_UsageError, ConfigError, RunFolderError, CheckpointError, LeRobotFormatError)
+
+
+_SIM_COMMANDS = {"train", "sweep", "eval", "rollout", "demos", "robot", "vlm-dataset"}
+
+
+@contextlib.contextmanager
+def native_stderr_to(path):
+    """Send what native code (XLA's compile alarms, C++ logs) writes to file descriptor 2 into ``path``, while
+    Python's ``sys.stderr`` (findjax's errors, warnings, tracebacks) stays where it was."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    log = open(path, "a", encoding="utf-8")
+    py_stderr = sys.stderr
+    sys.stderr = io.TextIOWrapper(os.fdopen(os.dup(saved), "wb", buffering=0), encoding="utf-8",
+                                  line_buffering=True, errors="backslashreplace")
+    os.dup2(log.fileno(), 2)
+    try:
+        yield log
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        sys.stderr.close()
+        sys.stderr = py_stderr
+        log.close()
+
+
+def _quiet_mjx_import(log) -> None:
+    """Import MJX with its "Failed to import warp" lines written to ``log`` (findjax runs MJX's jax backend)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        from mujoco import mjx  # noqa: F401
+    if buf.getvalue():
+        log.write(buf.getvalue())
+        log.flush()
+
+
+def _log_path(cmd: str):
+    from findjax import _compile
+
+    d = _compile.root_dir() / "logs"
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        old = sorted(d.glob("*.log"), key=lambda p: p.stat().st_mtime)[:-19]  # keep the newest 20
+        for p in old:
+            p.unlink(missing_ok=True)
+    except OSError:
+        return None
+    return d / f"{time.strftime('%Y%m%d-%H%M%S')}-{cmd}-{os.getpid()}.log"
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    return int(args.fn(args) or 0)
+    errors = _user_errors()
+    with contextlib.ExitStack() as stack:
+        if args.cmd in _SIM_COMMANDS:
+            if not args.no_compile_cache:
+                from findjax import _compile
+
+                _compile.enable_cache()
+            # on a terminal, XLA's "Very slow compile?" alarms and MJX's warp notice go to a log file instead
+            log_path = _log_path(args.cmd) if sys.stderr.isatty() and not args.show_xla_log else None
+            if log_path is not None:
+                log = stack.enter_context(native_stderr_to(log_path))
+                _quiet_mjx_import(log)
+                print(f"(XLA's compile messages: {log_path})", flush=True)
+        try:
+            return int(args.fn(args) or 0)
+        except errors as e:
+            print(f"findjax {args.cmd}: {e}", file=sys.stderr)
+            return 2
+        except FileNotFoundError as e:  # a path the user gave that is not there
+            print(f"findjax {args.cmd}: {e.filename or e}: no such file or folder", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

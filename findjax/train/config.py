@@ -201,7 +201,9 @@ def _build_dataclass(cls, field: str, values: Mapping, nested: Mapping[str, Any]
     except ConfigError:
         raise
     except (ValueError, TypeError) as e:
-        raise ConfigError(f"{field}: {e}") from None
+        # a check inside the class names the field as ``ClassName.field``: the user types ``section.field``
+        msg = str(e).replace(f"{cls.__name__}.", f"{field}.")
+        raise ConfigError(msg if msg != str(e) else f"{field}: {e}") from None
 
 
 def _check_hparams(hp: Mapping) -> None:
