@@ -51,6 +51,7 @@ def test_tiny_training_end_to_end(reference):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["train"]["num_workspaces"] == 4 and cfg["run"]["chunks"] == 3
     assert cfg["conventions"]["critic_updates_per_transition"] == pytest.approx(2 / 4)
+    assert all(r["compile_s"] >= 0 and r["chunk_s"] > 0 for r in recs)  # throughput is over chunk_s: no compile
     st = summary["state"]
     assert int(st.env_steps[0]) == 150
 
@@ -81,7 +82,7 @@ def test_chunk_episodes_leave_untasked_episodes_out_of_windows_and_counts():
 
 def test_config_errors_name_the_field():
     cases = {
-        "train.window=0": "window",
+        "train.window=0": "train.window: a positive integer",  # the field as typed, not the class's name
         "loop.eps=0": "loop.eps",
         "loop.eps=1.5": "loop.eps",
         "train.learner.nosuch=1": "train.learner.nosuch",
@@ -231,7 +232,9 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
     # the kernel inherits this environment; the checkout goes first on its path, so the notebook imports the
     # findjax under test even where the package is not installed (or an editable install points elsewhere)
     saved = {k: os.environ.get(k) for k in ("FINDJAX_RUN", "PYTHONPATH")}
-    os.environ["FINDJAX_RUN"] = str(out)
+    saved["PWD"] = os.environ.get("PWD")
+    os.environ["FINDJAX_RUN"] = os.path.relpath(out)  # relative to where "Jupyter" starts; the kernel runs elsewhere
+    os.environ["PWD"] = os.getcwd()
     os.environ["PYTHONPATH"] = os.pathsep.join([str(root)] + ([saved["PYTHONPATH"]] if saved["PYTHONPATH"] else []))
     try:
         NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
@@ -243,6 +246,75 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
                 os.environ[k] = v
     for name in ("learning_curves.png", "task_sampling.png", "per_task.png"):
         assert (out / "figures" / name).stat().st_size > 1000
+
+
+def test_plot_prints_strict_json_and_train_ends_in_a_summary_for_people(reference, tmp_path, capsys):
+    from findjax import cli
+
+    out, summary = reference
+    assert cli.main(["plot", str(out), "--out", str(tmp_path / "fig")]) == 0
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(("{", "[")))  # after the figures' paths
+    table = "\n".join(lines[start:])
+
+    def no_nan(c):
+        raise AssertionError(f"plot printed {c}: not JSON")
+
+    json.loads(table, parse_constant=no_nan)
+    lines = cli.train_summary(summary).splitlines()
+    assert lines[0].startswith(f"run folder: {out} (3 chunks")
+    assert "base policy" in lines[1] and "trained" in lines[1] and "-" not in lines[1].split("base policy")[1][:3]
+    assert any(f"findjax plot {out}" in ln for ln in lines) and any(f"findjax stats {out}" in ln for ln in lines)
+    assert any(f"findjax notebook {out}" in ln for ln in lines) and not any("{" in ln for ln in lines)
+
+
+def _snapshot(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_resume_of_a_finished_run_leaves_it_as_it_was(reference, trainer, tmp_path, capsys):
+    import shutil
+
+    from findjax.train import run
+
+    src, _ = reference
+    out = tmp_path / "done"
+    shutil.copytree(src, out)
+    before = _snapshot(out)
+    s = run.run("cpu", TINY, out=str(out), resume=True, trainer=trainer)
+    assert "already finished its 3 chunks" in capsys.readouterr().out
+    assert _snapshot(out) == before  # summary.json keeps its last_metrics and last_eval
+    assert s["already_finished"] and s["last_metrics"] and s["last_eval"] and s["chunks_done"] == 3
+
+
+def test_resume_falls_back_from_a_corrupted_checkpoint(reference, trainer, tmp_path, capsys):
+    """A bad CRC in the newest checkpoint: the run resumes from the one before, says which file it skipped, and
+    ends where the uninterrupted run ended."""
+    import shutil
+    import zipfile
+
+    from findjax.train import run
+
+    src, _ = reference
+    out = tmp_path / "bad_crc"
+    shutil.copytree(src, out)
+    ck = out / "checkpoints" / "ckpt_0000000003.npz"
+    raw = bytearray(ck.read_bytes())
+    with zipfile.ZipFile(ck) as z:
+        info = z.getinfo("leaf_00001.npy")
+    raw[info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size - 1] ^= 0xFF
+    ck.write_bytes(bytes(raw))
+    run.run("cpu", TINY, out=str(out), resume=True, trainer=trainer)
+    printed = capsys.readouterr().out
+    assert "skipped unreadable checkpoint(s) ckpt_0000000003.npz (" in printed
+    assert "continuing from ckpt_0000000002.npz" in printed
+
+    def strip(rs):
+        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "compile_s", "env_steps_per_s")}
+                for r in rs]
+
+    assert strip(records(out / "metrics.jsonl")) == strip(records(src / "metrics.jsonl"))
 
 
 def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, capsys):

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from findjax import _compile
 from findjax.agent import curriculum as C
 from findjax.agent.evaluate import make_evaluator, task_rates
 from findjax.tasks import CATEGORIES
@@ -254,6 +255,18 @@ def _empty_offline(cfg, n: int):
     return _broadcast(R.init(_transition_spec(cfg), cfg.offline_capacity), n)
 
 
+def compile_notice(preset: str) -> str:
+    """The line printed before a run's programs compile: what compiles and about how long it takes."""
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        took = ("about 3-4 minutes for the cpu preset on a 2-core CPU" if preset == "cpu"
+                else "many minutes on a CPU")
+    else:
+        took = f"about 3 minutes on one {getattr(dev, 'device_kind', dev.platform)}"
+    return (f"compiling the training programs (init, chunk, evaluation): {took} the first time; a later run of "
+            f"the same shapes loads them from the compilation cache in seconds")
+
+
 def run(
     preset: str = "cpu",
     overrides: Mapping | Sequence[str] | None = None,
@@ -265,6 +278,7 @@ def run(
     stop_after_chunks: int | None = None,
     deadline: float | None = None,
     final_reserve_s: float = 0.0,
+    fresh: bool = False,
 ) -> dict:
     """Run (or resume) a training run into the folder ``out``; returns the summary.
 
@@ -277,6 +291,9 @@ def run(
     first one's time being mostly its compile). A run stopped so is checkpointed
     and resumable, and its final evaluation (``run.final_eval_rollouts``) still runs, labelled with the online
     steps reached (``summary["stopped_by_budget"]``).
+    ``resume``: continue from the newest readable checkpoint (unreadable newer ones are skipped and named); a
+    finished run is left as it was and its summary returned. Without a usable checkpoint it stops with
+    ConfigError, unless ``fresh`` (then the run starts again from step 0).
     """
     res = resolve_run(preset, overrides)
     rows, hp, lp = members_of(res, variants)
@@ -286,10 +303,15 @@ def run(
     cfg_path = outdir / runs.CONFIG
     ckpts = CheckpointManager(outdir / runs.CHECKPOINTS, keep=res.run.keep_checkpoints)
     latest = ckpts.latest()
-    if not resume and (latest is not None or (outdir / runs.METRICS).exists()):
+    if not resume and (ckpts.steps() or (outdir / runs.METRICS).exists()):
         raise ConfigError(f"{outdir} already holds a run; pass resume=True (--resume) or a new --out")
     if resume and not cfg_path.exists():
         raise ConfigError(f"resume: {cfg_path} not found (nothing to resume)")
+    if resume and latest is None and not fresh:
+        found = ckpts.steps()
+        what = (f"none of its {len(found)} checkpoint file(s) can be read" if found else "it holds no checkpoint")
+        raise ConfigError(f"resume: {ckpts.directory}: {what}; pass --fresh (fresh=True) to start the run "
+                          f"again from step 0")
     offline, demo_info = None, None
     if uses_demos(res.run):
         if resume and latest is not None and cfg_path.exists():
@@ -318,7 +340,8 @@ def run(
     if resume:
         old = json.loads(cfg_path.read_text())
         diff = sorted(k for k in config if k != "device"
-                      and json.dumps(old.get(k), sort_keys=True) != json.dumps(config[k], sort_keys=True))
+                      and json.dumps(old.get(k), sort_keys=True) != json.dumps(runs.jsonable(config[k]),
+                                                                              sort_keys=True))  # as written
         if diff:
             raise ConfigError(f"resume: the configuration differs from the run's config.json in {diff}")
     outdir.mkdir(parents=True, exist_ok=True)
@@ -333,12 +356,24 @@ def run(
 
     if offline is None:  # no demonstrations, or resuming (the restore fills it): an empty buffer of the run's size,
         offline = _empty_offline(cfg, S)  # passed in either way, so runs with and without demos share one init program
+    if not quiet:
+        print(compile_notice(preset), flush=True)
     state = tr.init(_fold(keys, INIT_STREAM), hp, lp, offline)
     start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
     if resume and latest is not None:
-        restored = ckpts.restore(latest, like={"state": state})
+        restored = ckpts.restore(like={"state": state})  # the newest readable one
+        if restored.skipped and not quiet:
+            print(f"resume: skipped unreadable checkpoint(s) {', '.join(restored.skipped)}; continuing from "
+                  f"{ckpts.path(restored.step).name}", flush=True)
         state = restored.tree["state"]
         start_chunk, windows, evals_done = restored.meta["chunk"], restored.meta["windows"], restored.meta["evals"]
+        latest = restored.step
+        if start_chunk >= rc.chunks and (outdir / runs.SUMMARY).is_file():
+            summary = runs.read_json(outdir, runs.SUMMARY)  # a finished run: left as it was
+            if not quiet:
+                print(f"resume: {outdir} already finished its {rc.chunks} chunks; nothing to do (its files are "
+                      f"unchanged)", flush=True)
+            return {**summary, "already_finished": True, "wall_s_this_process": 0.0, "state": state}
     # resuming: drop what a killed process logged after its last checkpoint (everything, if it wrote none)
     resume_step = None if not resume else (start_chunk * W * cfg.chunk_steps if latest is not None else -1)
     metrics_log = MetricLogger(outdir / runs.METRICS, resume_step=resume_step)
@@ -385,14 +420,15 @@ def run(
                 if not (rc.checkpoint_every and c % rc.checkpoint_every == 0):  # else just saved at chunk c
                     ckpts.save(c, {"state": state}, {"chunk": c, "windows": windows, "evals": evals_done})
                 break
-        tc = time.perf_counter()
+        tc, compile0 = time.perf_counter(), _compile.seconds()
         state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
         # one transfer per chunk: the chunk's metrics and the counters the log reads
         m, h = jax.device_get((m, dict(
             env_steps=state.env_steps, updates=state.updates, episodes=state.loop.episodes.sum(-1),
             replay=state.online.size, refused=state.online.refused, interv=state.loop.interventions.sum(1),
             p_task=C.success_rate(state.loop.curriculum))))  # p_task [S, scopes, 8], interv [S, 4]
-        dt = time.perf_counter() - tc
+        compile_s = _compile.seconds() - compile0  # tracing / compiling this call, not running it
+        dt = max(time.perf_counter() - tc - compile_s, 1e-9)
         online = (c + 1) * W * cfg.chunk_steps
         ended, judged, oracle, task = (np.asarray(m[k]) for k in ("ended", "reward", "success", "task"))
         p_task, interv = h["p_task"], h["interv"]
@@ -412,7 +448,8 @@ def run(
                    "online_replay": int(h["replay"][i]), "refused_transitions": int(h["refused"][i]),
                    "residual_norm": float(np.asarray(m["residual_norm"][i]).mean()),
                    "gate_open": float(np.asarray(m["gate_open"][i]).mean()), "learner": lm,
-                   "chunk_s": round(dt, 3), "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
+                   "chunk_s": round(dt, 3), "compile_s": round(compile_s, 3),
+                   "env_steps_per_s": round(S * cfg.chunk_steps * W / dt, 1)}
             metrics_log.log(online, _flat(rec))
             rec_last.append(rec)
         runs.save_episodes(outdir, c, m, c * cfg.chunk_steps)
@@ -423,14 +460,15 @@ def run(
             _, last_eval = do_eval(state, evals_done, online)
             evals_done += 1
             last_eval_s = time.perf_counter() - te
-        last_chunk_s = time.perf_counter() - tc - (last_eval_s if due or c + 1 == rc.chunks else 0.0)
+        last_chunk_s = time.perf_counter() - tc - compile_s - (last_eval_s if due or c + 1 == rc.chunks else 0.0)
         if not quiet:
             rs = [r["rolling_success"] for r in rec_last if r["rolling_success"] is not None]
             ev = (f"  eval {np.mean([e['mean_success'] for e in last_eval]):.3f}"
                   if (due or c + 1 == rc.chunks) and last_eval else "")
             print(f"chunk {c + 1}/{rc.chunks}  online steps {online}  episodes {rec_last[0]['episodes']}  "
                   f"rolling success {np.mean(rs) if rs else float('nan'):.3f}{ev}  "
-                  f"{rec_last[0]['env_steps_per_s']:.0f} env-steps/s ({dt:.1f} s)", flush=True)
+                  f"{rec_last[0]['env_steps_per_s']:.0f} env-steps/s ({dt:.1f} s"
+                  f"{f', + {compile_s:.0f} s compiling' if compile_s >= 1 else ''})", flush=True)
         if (rc.checkpoint_every and (c + 1) % rc.checkpoint_every == 0) or c + 1 == rc.chunks:
             ckpts.save(c + 1, {"state": state}, {"chunk": c + 1, "windows": windows, "evals": evals_done})
         done_here += 1
@@ -508,5 +546,8 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     restored = CheckpointManager(p / runs.CHECKPOINTS, keep=None).restore(step, like=like)
     members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
                                trainer=tr)
-    return {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
-            "seed": seed, "overrides": extra, "members": [{k: m[k] for k in m if k != "episodes"} for m in members]}
+    out = {"run": str(p), "checkpoint_chunk": restored.step, "rollouts_per_task": res.run.eval_rollouts,
+           "seed": seed, "overrides": extra, "members": [{k: m[k] for k in m if k != "episodes"} for m in members]}
+    if restored.skipped:
+        out["skipped_unreadable_checkpoints"] = list(restored.skipped)
+    return out
