@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import pathlib
 import threading
+import time
 
 _EVENTS = (
     "/jax/core/compile/jaxpr_trace_duration",
@@ -16,27 +17,43 @@ _EVENTS = (
     "/jax/core/compile/backend_compile_duration",
     "/jax/compilation_cache/cache_retrieval_time_sec",
 )
-_total = 0.0
+_covered = 0.0  # seconds covered by the union of the events' intervals so far
+_open: list[list[float]] = []  # recent intervals [start, end], merged, sorted by start
 _lock = threading.Lock()
 _installed = False
 
 
 def _listen(event: str, duration: float, **_) -> None:
-    global _total
-    if event in _EVENTS:
-        with _lock:
-            _total += float(duration)
+    """Events nest (a trace inside a trace) and overlap (a cache load inside a compile): count their union."""
+    global _covered
+    if event not in _EVENTS:
+        return
+    end = time.perf_counter()
+    start = end - float(duration)
+    with _lock:
+        keep = []
+        for a, b in _open:
+            if b < start or a > end:
+                keep.append([a, b])
+            else:  # overlaps the new interval: merge into it
+                _covered -= b - a
+                start, end = min(start, a), max(end, b)
+        keep.append([start, end])
+        _covered += end - start
+        keep.sort()
+        _open[:] = keep[-64:]  # older intervals can no longer be overlapped by a new event's span in practice
 
 
 def seconds() -> float:
-    """Seconds this process has spent tracing, lowering, compiling or loading compiled programs so far."""
+    """Seconds of wall time this process has spent tracing, lowering, compiling or loading compiled programs so
+    far (the union of those events' intervals, so nested or overlapping events count once)."""
     global _installed
     if not _installed:
         import jax
 
         jax.monitoring.register_event_duration_secs_listener(_listen)
         _installed = True
-    return _total
+    return _covered
 
 
 def root_dir() -> pathlib.Path:

@@ -522,7 +522,6 @@ def _log_path(cmd: str):
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    errors = _user_errors()
     with contextlib.ExitStack() as stack:
         if args.cmd in _SIM_COMMANDS:
             if not args.no_compile_cache:
@@ -535,6 +534,7 @@ def main(argv: list[str] | None = None) -> int:
                 log = stack.enter_context(native_stderr_to(log_path))
                 _quiet_mjx_import(log)
                 print(f"(XLA's compile messages: {log_path})", flush=True)
+        errors = _user_errors()  # imports the simulator: after MJX's notice is diverted
         try:
             return int(args.fn(args) or 0)
         except errors as e:

@@ -3,6 +3,7 @@ the compilation cache, the log of XLA's messages, the notebook command. Nothing 
 import json
 import os
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -132,9 +133,18 @@ def test_compile_seconds_count_a_new_program():
 
     from findjax import _compile
 
-    t0 = _compile.seconds()
-    jax.block_until_ready(jax.jit(lambda x: jnp.sin(x) * 3.0 + x)(jnp.arange(7.0)))
-    assert _compile.seconds() > t0
+    inner = jax.jit(lambda y: jnp.sin(y) * 3.0)
+
+    @jax.jit
+    def outer(x):  # traces nest: inner's trace and lowering run inside outer's
+        for _ in range(5):
+            x = inner(x) + jnp.cos(x)
+        return x
+
+    t0, w0 = _compile.seconds(), time.perf_counter()
+    jax.block_until_ready(outer(jnp.arange(7.0)))
+    spent, wall = _compile.seconds() - t0, time.perf_counter() - w0
+    assert 0 < spent <= wall  # nested events count once: never more than the time that passed
 
 
 def test_notebook_command_names_the_run_absolutely(tmp_path, capsys):
