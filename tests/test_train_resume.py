@@ -56,7 +56,7 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path, capsys):
     assert meta_a["windows"] == meta_b["windows"]
 
     def strip(rs):
-        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "env_steps_per_s", "eval_s")}
+        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "compile_s", "env_steps_per_s", "eval_s")}
                 for r in rs]
 
     assert strip(records(out / "metrics.jsonl")) == strip(records(ref_out / "metrics.jsonl"))
