@@ -191,8 +191,9 @@ def loop_program(sim):
 _GROUPS = {"test_train_resume.py": "tiny_run", "test_train.py": "tiny_run", "test_demos.py": "tiny_run",
            "test_wiring.py": "tiny_run",
            "test_agent_loop.py": "loop", "test_loop_switches.py": "loop"}
-_HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_sweep.py", "test_wiring.py",
-                "test_demos.py", "test_agent_loop.py", "test_loop_switches.py", "test_expert_eval.py",
+_HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_sweep.py", "test_study.py",
+                "test_wiring.py", "test_demos.py", "test_agent_loop.py", "test_loop_switches.py", "test_expert_eval.py",
+                "test_robot_resume.py", "test_rollout_cli.py",
                 "test_workspace.py", "test_brax_env.py", "test_redq.py", "test_robot_loop.py", "test_vlm_eval.py")
 
 

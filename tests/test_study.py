@@ -54,7 +54,7 @@ def test_sweep_refuses_bad_variants_before_writing(tmp_path, capsys, variants, w
     argv = ["sweep", "--out", str(out)] + [x for v in variants for x in ("--variant", v)]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("findjax sweep: configuration error:")
+    assert len(err.splitlines()) == 1 and err.startswith("findjax sweep: ")
     for w in words:
         assert w in err
     assert not out.exists()

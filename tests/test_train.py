@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from findjax.train.config import ConfigError, parse_overrides, resolve
-from tiny_run import TINY, records
+from tiny_run import TINY, records, without_clock
 
 
 @pytest.fixture(scope="module")
@@ -355,11 +355,7 @@ def test_resume_falls_back_from_a_corrupted_checkpoint(reference, trainer, tmp_p
     assert "skipped unreadable checkpoint(s) ckpt_0000000003.npz (" in printed
     assert "continuing from ckpt_0000000002.npz" in printed
 
-    def strip(rs):
-        return [{k: v for k, v in r.items() if k not in ("time", "chunk_s", "compile_s", "env_steps_per_s")}
-                for r in rs]
-
-    assert strip(records(out / "metrics.jsonl")) == strip(records(src / "metrics.jsonl"))
+    assert without_clock(records(out / "metrics.jsonl")) == without_clock(records(src / "metrics.jsonl"))
 
 
 def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, capsys):

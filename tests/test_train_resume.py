@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from findjax.train.config import ConfigError
-from tiny_run import NO_EVAL, TINY, records, subprocess_env
+from tiny_run import NO_EVAL, TINY, records, subprocess_env, without_clock
 
 
 @pytest.fixture(scope="module")
@@ -55,12 +55,7 @@ def test_resume_after_sigkill_is_bit_identical(trainer, tmp_path, capsys):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert meta_a["windows"] == meta_b["windows"]
 
-    def strip(rs):
-        clock = ("time", "chunk_s", "compile_s", "env_steps_per_s", "eval_s", "wall_s_process")
-        return [{k: v for k, v in r.items() if k not in clock}
-                for r in rs]
-
-    assert strip(records(out / "metrics.jsonl")) == strip(records(ref_out / "metrics.jsonl"))
+    assert without_clock(records(out / "metrics.jsonl")) == without_clock(records(ref_out / "metrics.jsonl"))
 
     # the command line's --resume reaches the same checks: a changed configuration is refused, naming the section
     # (in this process: the refusal comes before anything is traced, and a process start costs ~10 s here)

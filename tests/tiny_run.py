@@ -33,6 +33,14 @@ def records(path):
         return [json.loads(line) for line in f if line.strip()]
 
 
+# a metrics record's fields that measure time, not the run: left out when two runs' records are compared
+CLOCK_FIELDS = ("time", "chunk_s", "compile_s", "env_steps_per_s", "eval_s", "wall_s_process")
+
+
+def without_clock(recs):
+    return [{k: v for k, v in r.items() if k not in CLOCK_FIELDS} for r in recs]
+
+
 def subprocess_env():
     env = dict(os.environ)  # the parent's XLA flags and compilation cache (conftest.py)
     env["PYTHONUNBUFFERED"] = "1"
