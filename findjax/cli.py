@@ -375,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim = argparse.ArgumentParser(add_help=False)  # options of every command that compiles simulator programs
     sim.add_argument("--no-compile-cache", action="store_true",
                      help="do not use JAX's persistent compilation cache ($FINDJAX_CACHE_DIR/jax, default "
-                          "~/.cache/findjax/jax), which lets a second run of the same shapes start in seconds")
+                          "~/.cache/findjax/jax), which spares a second run of the same shapes XLA's compile")
     sim.add_argument("--show-xla-log", action="store_true",
                      help="show XLA's compile messages on the terminal (default there: written to a log file "
                           "under $FINDJAX_CACHE_DIR/logs)")

@@ -270,7 +270,7 @@ def compile_notice(preset: str) -> str:
     else:
         took = f"about 3 minutes on one {getattr(dev, 'device_kind', dev.platform)}"
     return (f"compiling the training programs (init, chunk, evaluation): {took} the first time; a later run of "
-            f"the same shapes loads them from the compilation cache in seconds")
+            f"the same shapes skips XLA's compile through the compilation cache (tracing still runs)")
 
 
 def run(
