@@ -80,8 +80,11 @@ def train_summary(summary: dict) -> str:
     out = summary["run"]
     before = _mean_success([e for e in runs.read_evals(out) if e.get("online_steps") == 0])
     fe = summary.get("final_eval")
+    last = summary.get("last_eval") or []
+    n_last = min(last[0]["episodes"].values()) if last and last[0].get("episodes") else None
     after, how = ((_mean_success(fe["members"]), f"final evaluation, {fe['rollouts_per_task']} episodes per task")
-                  if fe else (_mean_success(summary.get("last_eval")), "last evaluation"))
+                  if fe else (_mean_success(last), "last evaluation"
+                              + (f", {n_last} episode(s) per task: a rough figure" if n_last is not None else "")))
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     steps = (summary.get("last_metrics") or [{}])[0].get("online_steps")
     lines = [f"run folder: {out} ({summary['chunks_done']} chunks"
