@@ -115,6 +115,19 @@ class _ServerThread:
     def __exit__(self, *exc) -> None:
         self.stop()
 
+    def _shutdown(self) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        """Stop serving (idempotent): cancel the lifetime timer, shut the server down, join its thread."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        if self._timer is not None:
+            self._timer.cancel()
+        self._shutdown()
+        self._thread.join(timeout=5.0)
+
 
 class FakeOpenPIServer(_ServerThread):
     """An openpi-protocol websocket server. ``policy(obs_dict) -> reply dict`` (default :func:`droid_fake_policy`)."""
@@ -215,14 +228,8 @@ class FakeOpenPIServer(_ServerThread):
         except (ConnectionClosed, OSError):
             return
 
-    def stop(self) -> None:
-        if self._stopped.is_set():
-            return
-        self._stopped.set()
-        if self._timer is not None:
-            self._timer.cancel()
+    def _shutdown(self) -> None:
         self._server.shutdown()
-        self._thread.join(timeout=5.0)
 
 
 # --- OpenAI-compatible chat server ----------------------------------------------------------------------------
@@ -371,12 +378,6 @@ class FakeOpenAIServer(_ServerThread):
     def base_url(self) -> str:
         return f"http://{self.host}:{self.port}/v1"
 
-    def stop(self) -> None:
-        if self._stopped.is_set():
-            return
-        self._stopped.set()
-        if self._timer is not None:
-            self._timer.cancel()
+    def _shutdown(self) -> None:
         self._httpd.shutdown()
         self._httpd.server_close()
-        self._thread.join(timeout=5.0)
