@@ -249,6 +249,31 @@ def gpu_sweep(tmp_path_factory):
     return root / "sweep"
 
 
+def test_sweep_table_curve_gives_each_evaluation_with_the_seeds_interval(gpu_sweep, capsys):
+    """experiments/sweep_table.py --curve on the GPU sweep: a row per evaluation, per variant the mean over its two
+    seeds +- the t interval; "-" for the process seconds that this older run did not log."""
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location(
+        "sweep_table", pathlib.Path(__file__).parent.parent / "experiments" / "sweep_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main([str(gpu_sweep), "--curve"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [c.strip() for c in lines[0].strip("|").split("|")] == [
+        "process s", "online steps", "sac", "lowent", "td3", "td3slow"]
+    evals = records(gpu_sweep / "evals.jsonl")
+    steps = sorted({r["online_steps"] for r in evals})
+    rows = [line for line in lines[2:] if line.startswith("| -")]
+    assert len(rows) == len(steps)
+    last = [c.strip() for c in rows[-1].strip("|").split("|")]
+    ys = [r["mean_success"] for r in evals if r["variant"] == "td3" and r["online_steps"] == steps[-1]]
+    mean, half = (float(x) for x in last[4].split("+-"))
+    assert mean == pytest.approx(np.mean(ys), abs=5e-4)
+    assert half == pytest.approx(t95(1) * np.std(ys, ddof=1) / 2 ** .5, abs=5e-4)
+
+
 def test_a_gpu_sweep_reads_per_variant_with_the_seeds_interval(gpu_sweep, capsys):
     import matplotlib.pyplot as plt
 

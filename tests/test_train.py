@@ -393,6 +393,11 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
     assert capsys.readouterr().out == text
     with pytest.raises(SystemExit, match="--last"):
         mod.main([str(out), "--last", "0"])
+    assert mod.main([str(out), "--curve"]) == 0  # one row per evaluation: process seconds, online steps, success
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in capsys.readouterr().out.splitlines()[2:]]
+    rows = rows[:len(evals)]
+    assert [r[0] for r in rows] == [f"{e['wall_s_process']:.0f}" for e in records(out / "evals.jsonl")]
+    assert [float(r[2]) for r in rows] == pytest.approx(evals, abs=5e-4)
 
 
 class _Clock:

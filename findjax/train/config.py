@@ -112,7 +112,8 @@ PRESETS: dict[str, dict] = {
     # critic updates per vectorised step halve (10: the targets, tau 0.05 per update, move half as far per step of
     # the workspaces). Critic updates per transition: 0.0024 (gpu preset: 0.078). The curriculum's window holds
     # ~2 episodes of every workspace (K = 1024 per task: experiments/curriculum_scale.py). 2M online rows x 564 B =
-    # 1.1 GB. Run it with --time-budget / --resume (experiments/RESULTS.md, "FIND at scale").
+    # 1.1 GB. The actor's rate stays at 1e-4: at 1e-3 it climbed faster, then fell back (experiments/RESULTS.md,
+    # "FIND at scale"). Run it with --time-budget / --resume.
     "scale": {
         "run": dict(chunks=400, eval_every=1_638_400, eval_rollouts=32, final_eval_rollouts=32, checkpoint_every=0,
                     demos_per_task=50),
