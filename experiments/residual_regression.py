@@ -39,12 +39,13 @@ from findjax.agent.evaluate import make_evaluator, sample_task_layouts, task_rat
 from findjax.tasks import TIME_LIMIT
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.rl import adam as adam_lib
-from findjax.rl import encoders as E
 from findjax.rl import networks
 from findjax.rl.redq import make_learner
+from findjax.sim import features as SF
 from findjax.sim import scene as L
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
+from findjax.train.encoding import learner_encoder
 from findjax.train.run import resolve_run
 
 INPUTS = ("actor", "actor+rel")
@@ -58,10 +59,10 @@ def make_inputs(learner, kind: str):
     if kind not in INPUTS:
         raise ValueError(f"--inputs: one of {INPUTS}, got {kind!r}")
     cfg = learner.cfg
-    base_dim = E.STATE_FEATURE_SIZE + cfg.proprio_dim + cfg.lang_dim + cfg.action_space.dim
+    base_dim = SF.STATE_FEATURE_SIZE + cfg.proprio_dim + cfg.lang_dim + cfg.action_space.dim
 
     def inputs(lang_p, z, a_base, task):
-        x = learner.features({}, lang_p, z, E.proprio_from_z(z), task)
+        x = learner.features({}, lang_p, z, SF.proprio_from_z(z), task)
         parts = [x, a_base]
         if kind == "actor+rel":
             p = a_base[..., :3]
@@ -207,7 +208,7 @@ def main(argv=None) -> int:
     if cfg.learner.encoder != "state":
         p.error("--preset: this check needs the state encoder")
     ws = Workspace(cfg.sim)
-    learner = make_learner(cfg.learner)
+    learner = make_learner(cfg.learner, encoder=learner_encoder(cfg.learner))
     scale = float(res.hparams.residual_scale)
     base_reset, base_act = make_base_policy(cfg.imperfection)
     dim, inputs = make_inputs(learner, a.inputs)

@@ -18,11 +18,12 @@ from findjax.io import demos as DS
 from findjax.policy import relabel as REL
 from findjax import tasks as TK
 from findjax.policy.base import Imperfection
-from findjax.rl import encoders as E
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig
+from findjax.sim import features as SF
 from findjax.sim import scene as L
 from findjax.tasks import INSTRUCTIONS, NUM_TASKS
+from findjax.train.encoding import learner_encoder
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
@@ -290,7 +291,7 @@ def test_relabel_with_the_imperfect_policy_differs(episodes, imperfect):
 
 def test_fill_offline_buffer(episodes):
     n = sum(len(e["next.done"]) for e in episodes)
-    spec = R.spec_from_config(LearnerConfig())
+    spec = R.spec_from_config(LearnerConfig(), learner_encoder(LearnerConfig()))
     assert spec.obs.shape == (L.Z_SIZE,) and spec.proprio.shape == (4,)
     st = REL.relabel_and_fill(episodes, REC.default_policy(), R.init(spec, n + 37), block_rows=512,
                             chunk_episodes=N_WS)
@@ -302,7 +303,7 @@ def test_fill_offline_buffer(episodes):
     z = np.concatenate([e["observation.state"] for e in episodes])
     act = np.concatenate([e["action"] for e in episodes])
     np.testing.assert_array_equal(d.obs[:n], z)
-    np.testing.assert_allclose(d.proprio[:n], np.asarray(E.proprio_from_z(z)), atol=0)
+    np.testing.assert_allclose(d.proprio[:n], np.asarray(SF.proprio_from_z(z)), atol=0)
     np.testing.assert_array_equal(d.action[:n], act)
     np.testing.assert_allclose(d.base_action[:n], act, atol=1e-6)  # perfect expert relabels its own demos
     np.testing.assert_array_equal(d.task[:n], np.repeat([TK.task_id(e["task"]) for e in episodes],
@@ -319,13 +320,13 @@ def test_fill_offline_buffer(episodes):
 
 def test_fill_features_and_recorded_proprio(episodes, imperfect):
     n = sum(len(e["next.done"]) for e in episodes)
-    spec = R.transition_spec((E.STATE_FEATURE_SIZE,), 16, 8)
+    spec = R.transition_spec((SF.STATE_FEATURE_SIZE,), 16, 8)
     traces0 = REL._TRACES["fill"]
     st = REL.relabel_and_fill(episodes, imperfect, R.init(spec, n), block_rows=1024)
     assert REL._TRACES["fill"] - traces0 == 1  # every block (the padded last one too) runs one program
     assert int(st.inserted) == n and int(st.refused) == 0
     z = np.concatenate([e["observation.state"] for e in episodes])
-    np.testing.assert_allclose(np.asarray(st.data.obs), np.asarray(E.state_features(jnp.asarray(z))), atol=0)
+    np.testing.assert_allclose(np.asarray(st.data.obs), np.asarray(SF.state_features(jnp.asarray(z))), atol=0)
     np.testing.assert_array_equal(np.asarray(st.data.proprio),
                                   np.concatenate([e["observation.proprio"] for e in episodes]))
     assert np.abs(np.asarray(st.data.base_action) - np.asarray(st.data.action)).max() > 1e-3

@@ -282,6 +282,7 @@ def test_residual_regression_scores_and_inputs():
     import jax.numpy as jnp
 
     from findjax.rl.redq import make_learner
+    from findjax.train.encoding import learner_encoder
     from findjax.train.run import resolve_run
 
     mod = _load("residual_regression")
@@ -296,7 +297,8 @@ def test_residual_regression_scores_and_inputs():
     assert abs(mod.per_task_mean_r2(train, exact) - 1.0) < 1e-6
     exact["target"][:, 0] = [0.0, 2.0]  # the means swapped: errors 2 + 2 squared = 8 against SS 2 -> R^2 = -3
     assert abs(mod.per_task_mean_r2(train, exact) + 3.0) < 1e-6
-    learner = make_learner(resolve_run("cpu").train.learner)
+    lcfg = resolve_run("cpu").train.learner
+    learner = make_learner(lcfg, encoder=learner_encoder(lcfg))
     lang_p = learner.init(jax.random.PRNGKey(0)).params.lang
     rng = np.random.default_rng(0)
     z = jnp.asarray(rng.uniform(0, 0.5, (3, L.Z_SIZE)), jnp.float32)

@@ -68,12 +68,14 @@ def test_projection_is_trainable_and_table_frozen():
 def test_actor_gradient_on_projection_is_zero_critic_gradient_is_not():
     """The projection learns through the critic loss; the actor loss sees z_l under stop_gradient."""
     from findjax.rl import config, redq, replay
+    from findjax.train.encoding import learner_encoder
 
     cfg = config.LearnerConfig(hidden=(16,), num_q=3, lang_dim=6, batch_size=4, utd=1, actor_every=1)
-    learner = redq.make_learner(cfg)
+    enc = learner_encoder(cfg)
+    learner = redq.make_learner(cfg, encoder=enc)
     hp = config.default_hparams(cfg)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0), hp)
-    spec = replay.spec_from_config(cfg)
+    spec = replay.spec_from_config(cfg, enc)
     keys = jax.random.split(jax.random.PRNGKey(1), len(spec))
     batch = replay.Transition(*[jax.random.uniform(k, (4,) + s.shape).astype(s.dtype) for k, s in zip(keys, spec)])
     batch = batch._replace(task=jnp.array([0, 3, 5, 7]), done=jnp.zeros(4))

@@ -408,8 +408,32 @@ def test_image_encoder_learns_through_critic_only():
 def test_rl_imports_without_mujoco_or_torch():
     code = ("import sys, findjax.rl.redq, findjax.rl.replay, findjax.policy.residual; "
             "bad = [m for m in ('mujoco', 'torch', 'pyarrow', 'flax', 'optax') if m in sys.modules]; "
+            "bad += [m for m in sys.modules if m.startswith(('findjax.sim', 'findjax.agent', 'findjax.train'))]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+
+
+def test_rl_imports_only_itself_and_the_task_vocabulary():
+    """Every import statement in findjax/rl (lazy ones included) names findjax.rl, findjax.tasks or findjax itself:
+    the learner never reaches the simulator, agent, policy, training or robot floors."""
+    import ast
+    from pathlib import Path
+
+    rl = Path(redq.__file__).parent
+    bad = []
+    for path in sorted(rl.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level > 1:  # above findjax/rl
+                names = [f"findjax.{node.module or '?'}"]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module] if node.module != "findjax" else [f"findjax.{a.name}" for a in node.names]
+            else:
+                continue
+            bad += [f"{path.name}:{node.lineno} {n}" for n in names if n.split(".")[0] == "findjax"
+                    and n != "findjax" and not n.startswith(("findjax.rl", "findjax.tasks"))]
+    assert len(list(rl.glob("*.py"))) >= 8 and not bad, bad
 
 
 def test_weight_decay_and_clipping_switches():

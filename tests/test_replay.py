@@ -99,8 +99,9 @@ def test_mixed_fraction_traced(sample_mixed):
 
 def test_spec_from_config():
     from findjax.rl.config import LearnerConfig
+    from findjax.train.encoding import learner_encoder
 
-    spec = replay.spec_from_config(LearnerConfig())
+    spec = replay.spec_from_config(LearnerConfig(), learner_encoder(LearnerConfig()))
     assert spec.obs.shape == (53,) and spec.base_action.shape == (8,) and spec.next_base_action.shape == (8,)
     img = replay.spec_from_config(LearnerConfig(encoder="image", image_shape=(2, 16, 16, 3)))
     assert img.obs.shape == (2, 16, 16, 3) and img.obs.dtype == jnp.uint8

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from findjax.policy import residual
-from findjax.rl import config, encoders, redq
+from findjax.rl import config, redq
 from findjax.sim import scene as L
+from findjax.sim.features import proprio_from_z
+from findjax.train.encoding import learner_encoder
 
 # the hand-worked numbers below use a whole unit of quaternion range; the default is EE_QUAT_DELTA_RANGE
 SPACE = config.ee_pose_space((0.2, -0.4, 0.0), (0.8, 0.4, 0.6), delta_range=(0.3, 0.4, 0.3, 1, 1, 1, 1, 0.5))
@@ -63,7 +65,7 @@ def test_gate_select_traced_and_vmappable():
 def sim_policy():
     cfg = config.LearnerConfig(action_space=SPACE, hidden=(16,), num_q=3, lang_dim=4, batch_size=4, utd=1,
                                actor_every=1)
-    learner = redq.make_learner(cfg)
+    learner = redq.make_learner(cfg, encoder=learner_encoder(cfg))
     hp = config.default_hparams(cfg)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0), hp)
     pol = residual.make_residual_policy(learner)
@@ -73,7 +75,7 @@ def sim_policy():
 def _sim_inputs(n):
     z = jax.random.uniform(jax.random.PRNGKey(1), (n, L.Z_SIZE))
     base = jnp.tile(jnp.array([0.5, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0]), (n, 1))
-    return z, encoders.proprio_from_z(z), jnp.arange(n) % 8, base
+    return z, proprio_from_z(z), jnp.arange(n) % 8, base
 
 
 def test_act_at_init_executes_the_base(sim_policy):

@@ -1,12 +1,16 @@
-"""findjax.rl.networks and findjax.rl.encoders: shapes, hand-checked values, zero-init residual, ensembles."""
+"""findjax.rl.networks and findjax.rl.encoders, and the state encoder over findjax.sim.features: shapes,
+hand-checked values, zero-init residual, ensembles."""
 import findjax  # noqa: F401
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from findjax.rl import encoders, networks
+from findjax.rl import encoders, networks, redq, replay
+from findjax.rl.config import LearnerConfig
+from findjax.sim import features as SF
 from findjax.sim import scene as L
+from findjax.train.encoding import learner_encoder
 
 
 def test_layer_norm_matches_numpy():
@@ -92,9 +96,9 @@ def test_state_features_by_hand():
     z[L.GRIPPER_OPENING] = 0.08
     z[L.A_IN_BOWL] = 1.0
     z[L.MUG_AT_REST] = 1.0
-    f = np.asarray(encoders.state_features(jnp.asarray(z)))
-    assert f.shape == (encoders.STATE_FEATURE_SIZE,) == (50,)
-    named = dict(zip(encoders.STATE_FEATURE_NAMES, f))
+    f = np.asarray(SF.state_features(jnp.asarray(z)))
+    assert f.shape == (SF.STATE_FEATURE_SIZE,) == (50,)
+    named = dict(zip(SF.STATE_FEATURE_NAMES, f))
     np.testing.assert_allclose([named["cube_a_rel_x"], named["cube_a_rel_y"], named["cube_a_rel_z"]],
                                [0.1, 0.1, -0.28], atol=1e-6)
     np.testing.assert_allclose([named["cube_b_rel_x"], named["mug_rel_y"], named["mug_rel_z"]], [-0.1, 0.3, -0.25],
@@ -102,20 +106,34 @@ def test_state_features_by_hand():
     assert named["cube_a_quat_w"] == 1 and named["mug_quat_z"] == 1
     np.testing.assert_allclose([named["drawer_opening"], named["gripper_opening"]], [0.12, 0.08], atol=1e-7)
     assert named["a_in_bowl"] == 1 and named["mug_at_rest"] == 1 and named["b_in_bowl"] == 0
-    batched = encoders.state_features(jnp.stack([jnp.asarray(z)] * 3).reshape(3, 1, -1))
+    batched = SF.state_features(jnp.stack([jnp.asarray(z)] * 3).reshape(3, 1, -1))
     assert batched.shape == (3, 1, 50)
-    np.testing.assert_allclose(encoders.proprio_from_z(jnp.asarray(z)), [0.5, 0.0, 0.3, 0.08], atol=1e-7)
+    np.testing.assert_allclose(SF.proprio_from_z(jnp.asarray(z)), [0.5, 0.0, 0.3, 0.08], atol=1e-7)
     with pytest.raises(ValueError, match="Z_SIZE"):
-        encoders.state_features(jnp.zeros(10))
+        SF.state_features(jnp.zeros(10))
 
 
 def test_encoder_interface():
-    enc = encoders.make_encoder("state")
+    enc = learner_encoder(LearnerConfig())
     assert enc.obs_shape == (L.Z_SIZE,) and enc.feature_dim == 50 and enc.init(jax.random.PRNGKey(0)) == {}
+    z = jax.random.uniform(jax.random.PRNGKey(1), (3, L.Z_SIZE))
+    np.testing.assert_array_equal(enc.apply({}, z), SF.state_features(z))
     ident = encoders.make_encoder("identity", obs_dim=7)
     assert ident.apply({}, jnp.ones((2, 7))).shape == (2, 7)
     with pytest.raises(ValueError, match="unknown kind"):
         encoders.make_encoder("resnet")
+
+
+def test_state_encoder_must_be_passed_in():
+    """The learner does not know z's layout: asked for "state" without an encoder it says where to get one."""
+    with pytest.raises(ValueError, match="learner_encoder"):
+        encoders.make_encoder("state")
+    with pytest.raises(ValueError, match="LearnerConfig.encoder='state'.*learner_encoder"):
+        redq.make_learner(LearnerConfig())
+    with pytest.raises(ValueError, match="LearnerConfig.encoder='state'"):
+        replay.spec_from_config(LearnerConfig())
+    cfg = LearnerConfig(encoder="identity", obs_dim=5)
+    assert learner_encoder(cfg).feature_dim == 5 and replay.spec_from_config(cfg).obs.shape == (5,)
 
 
 def test_random_shift_is_a_crop_of_the_padded_image():

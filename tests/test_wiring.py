@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from findjax.agent import judge as J
-from findjax.rl import encoders as E
 from findjax.sim import scene as L
+from findjax.sim.features import proprio_from_z
 from tiny_run import TINY, records
 
 CHUNKS = 10  # 500 steps: every workspace ends an episode (time limits 200-400 steps)
@@ -63,8 +63,8 @@ def check_rows(m, g, have, judge):
     np.testing.assert_array_equal(g["done"][h], ended[h].astype(np.float32), err_msg="done: exactly at episode ends")
     np.testing.assert_array_equal(g["reward"][h], (m["reward"][:-1] * ended)[h],
                                   err_msg="reward: the judged verdict, on ended episodes only")
-    np.testing.assert_allclose(g["proprio"][h], np.asarray(E.proprio_from_z(g["obs"][h])), err_msg="proprio")
-    np.testing.assert_allclose(g["next_proprio"][h], np.asarray(E.proprio_from_z(g["next_obs"][h])),
+    np.testing.assert_allclose(g["proprio"][h], np.asarray(proprio_from_z(g["obs"][h])), err_msg="proprio")
+    np.testing.assert_allclose(g["next_proprio"][h], np.asarray(proprio_from_z(g["next_obs"][h])),
                                err_msg="next_proprio")
     # within an episode, the scene after step t is the scene step t+1 acted on; its base action is t's next one
     cont = h[:-1] & h[1:] & ~ended[:-1]

@@ -9,7 +9,7 @@ observation.state      float32 [T, 53]  the scene-state vector z before each act
 observation.proprio    float32 [T, 16]  ``Workspace.proprio``: 7 joint positions, gripper opening, gripper-site
                                         position (3), hand quaternion (4), last gripper command. The full robot
                                         proprioception a real recording would hold; the learner's 4-D sim proprio
-                                        (``encoders.proprio_from_z``) is recomputed from z when filling the buffer.
+                                        (``sim.features.proprio_from_z``) is recomputed from z when filling the buffer.
 action                 float32 [T, 8]   the commanded action sent to ``Workspace.step`` (position, quaternion w-first,
                                         gripper); ``step`` applies its documented clamps (box clip, renormalised
                                         quaternion) on top, as a robot's controller would.

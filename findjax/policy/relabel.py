@@ -2,7 +2,7 @@
 (the paper's "offline demonstrations, base actions relabelled").
 
 Storage (:func:`save_demos` / :func:`load_demos`): ``findjax.io.lerobot`` at 50 fps (the control rate),
-``robot_type = "franka_panda_sim"``; features carry names (z's from ``layout.NAMES``).
+``robot_type = "franka_panda_sim"``; features carry names (z's from ``scene.NAMES``).
 
 Relabelling (:func:`relabel_base_actions`, :func:`relabel_and_fill`): for every episode the base policy (a state
 machine) is reset on the episode's first z with the episode's task, then fed the recorded z sequence step by step;
@@ -36,8 +36,8 @@ import jax.numpy as jnp
 
 from findjax.io.demos import ACT_DIM, PROPRIO_DIM, check_episode
 from findjax.policy.record import DEFAULT_HORIZON, _Programs, default_policy
-from findjax.rl import encoders as E
 from findjax.rl import replay as R
+from findjax.sim import features as SF
 from findjax.sim import scene as L
 from findjax.tasks import NUM_TASKS, task_id
 
@@ -125,13 +125,13 @@ def _obs_mode(mode, width: int) -> str:
     if mode == "auto":
         if width == L.Z_SIZE:
             return "z"
-        if width == E.STATE_FEATURE_SIZE:
+        if width == SF.STATE_FEATURE_SIZE:
             return "features"
         raise ValueError(f"relabel_and_fill: replay obs width {width} is neither z ({L.Z_SIZE}, the state "
-                         f"encoder's input) nor state features ({E.STATE_FEATURE_SIZE}); pass obs='z'|'features'")
+                         f"encoder's input) nor state features ({SF.STATE_FEATURE_SIZE}); pass obs='z'|'features'")
     if mode not in ("z", "features"):
         raise ValueError(f"relabel_and_fill: obs must be 'auto', 'z' or 'features', got {mode!r}")
-    want = L.Z_SIZE if mode == "z" else E.STATE_FEATURE_SIZE
+    want = L.Z_SIZE if mode == "z" else SF.STATE_FEATURE_SIZE
     if width != want:
         raise ValueError(f"relabel_and_fill: obs={mode!r} gives width {want}, the replay buffer holds {width}")
     return mode
@@ -139,13 +139,13 @@ def _obs_mode(mode, width: int) -> str:
 
 def _proprio_mode(mode, width: int) -> str:
     if mode == "auto":
-        if width == 4:
+        if width == SF.Z_PROPRIO_DIM:
             return "z"
         if width == PROPRIO_DIM:
             return "recorded"
-        raise ValueError(f"relabel_and_fill: replay proprio width {width} is neither 4 (proprio_from_z) nor "
-                         f"{PROPRIO_DIM} (observation.proprio); pass proprio='z'|'recorded'")
-    want = {"z": 4, "recorded": PROPRIO_DIM}.get(mode)
+        raise ValueError(f"relabel_and_fill: replay proprio width {width} is neither {SF.Z_PROPRIO_DIM} "
+                         f"(proprio_from_z) nor {PROPRIO_DIM} (observation.proprio); pass proprio='z'|'recorded'")
+    want = {"z": SF.Z_PROPRIO_DIM, "recorded": PROPRIO_DIM}.get(mode)
     if want is None:
         raise ValueError(f"relabel_and_fill: proprio must be 'auto', 'z' or 'recorded', got {mode!r}")
     if width != want:
@@ -162,9 +162,9 @@ def _make_fill(obs_mode: str, proprio_mode: str, num_tasks: int | None):
 
     def fill(state, z, nz, prop, nprop, task, base, nbase, action, reward, done, valid):
         _TRACES["fill"] += 1
-        ob = (lambda x: x) if obs_mode == "z" else E.state_features
+        ob = (lambda x: x) if obs_mode == "z" else SF.state_features
         if proprio_mode == "z":
-            prop, nprop = E.proprio_from_z(z), E.proprio_from_z(nz)
+            prop, nprop = SF.proprio_from_z(z), SF.proprio_from_z(nz)
         tr = R.Transition(obs=ob(z), proprio=prop, task=task, base_action=base, action=action, reward=reward,
                           done=done, next_obs=ob(nz), next_proprio=nprop, next_base_action=nbase)
         return R.insert(state, tr, valid, num_tasks)
@@ -179,8 +179,8 @@ def relabel_and_fill(episodes: Sequence[dict], base_policy: tuple[Callable, Call
     transitions into ``replay_state`` (the offline buffer); returns the new state.
 
     ``obs``: what ``Transition.obs`` holds, ``"z"`` (the state encoder's input, what ``spec_from_config`` gives)
-    or ``"features"`` (``encoders.state_features(z)``); ``"auto"`` picks by the buffer's obs width.
-    ``proprio``: ``"z"`` (``encoders.proprio_from_z``, 4-D) or ``"recorded"`` (``observation.proprio``, 16-D);
+    or ``"features"`` (``sim.features.state_features(z)``); ``"auto"`` picks by the buffer's obs width.
+    ``proprio``: ``"z"`` (``sim.features.proprio_from_z``, 4-D) or ``"recorded"`` (``observation.proprio``, 16-D);
     ``"auto"`` by width. Rows are inserted in jitted blocks of ``min(block_rows, capacity)`` (one program).
     A buffer smaller than the data keeps the newest rows (ring buffer). Raises if any row was refused."""
     spec = replay_state.data
@@ -238,12 +238,13 @@ def relabel_and_fill(episodes: Sequence[dict], base_policy: tuple[Callable, Call
 
 def offline_buffer(episodes: Sequence[dict], base_policy, spec: R.Transition | None = None, capacity: int | None = None,
                    key=None, **kw) -> R.ReplayState:
-    """A fresh offline buffer (default spec: ``spec_from_config(LearnerConfig())``, capacity = all transitions)
-    filled by :func:`relabel_and_fill`."""
+    """A fresh offline buffer (default spec: z observations with ``LearnerConfig()``'s proprio and action widths,
+    what the ``"state"`` encoder reads; capacity = all transitions) filled by :func:`relabel_and_fill`."""
     if spec is None:
         from findjax.rl.config import LearnerConfig
 
-        spec = R.spec_from_config(LearnerConfig())
+        cfg = LearnerConfig()
+        spec = R.transition_spec((L.Z_SIZE,), cfg.proprio_dim, cfg.act_dim)
     n = sum(len(ep["next.done"]) for ep in episodes)
     return relabel_and_fill(episodes, base_policy, R.init(spec, capacity or max(n, 1)), key, **kw)
 

@@ -1,11 +1,11 @@
-"""Observation encoders behind one interface: ``make_encoder(kind, ...) -> Encoder(init, apply, ...)``.
+"""Observation encoders behind one interface: ``Encoder(init, apply, obs_shape, obs_dtype, feature_dim)``.
 
 ``apply(params, obs, key=None) -> features [..., feature_dim]``; ``key`` turns on training-time augmentation
 (the image encoder's DrQ random shift); ``None`` is the deterministic path used to act and for targets' inputs.
 
-- ``"state"``: the simulation's default. ``obs`` is the scene-state vector z (``findjax.sim.scene``, Z_SIZE = 53);
-  features = :func:`state_features` (object poses relative to the gripper, drawer and gripper openings, relation
-  flags). No parameters.
+- ``"state"``: the simulation's default, a fixed function of the scene vector z with no parameters. The learner
+  does not know z's layout: the caller passes that encoder in (``findjax.train.encoding.learner_encoder(cfg)``
+  builds it with :func:`make_feature_encoder` over ``findjax.sim.features.state_features``).
 - ``"image"``: a small CNN in pure JAX over the two camera views, ``obs`` uint8 ``[..., V, H, W, C]``; one conv
   tower per view (DrQ's: 3x3 convs, 32 channels, strides 2-1-1-1, ReLU), the flattened towers concatenated, then
   linear -> LayerNorm -> tanh. Trained through the critic loss (the learner stops its gradient in the actor loss).
@@ -19,42 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from findjax.rl import networks
-from findjax.sim import scene as L
 
 Params = Any
-
-# ---------------------------------------------------------------------------------------------------------------
-# state features from z
-# ---------------------------------------------------------------------------------------------------------------
-STATE_FEATURE_NAMES = (
-    [f"cube_a_rel_{c}" for c in "xyz"] + [f"cube_b_rel_{c}" for c in "xyz"] + [f"mug_rel_{c}" for c in "xyz"]
-    + [f"cube_a_quat_{c}" for c in "wxyz"] + [f"cube_b_quat_{c}" for c in "wxyz"] + [f"mug_quat_{c}" for c in "wxyz"]
-    + ["drawer_opening", "gripper_opening"] + list(L.FLAG_NAMES)
-)
-STATE_FEATURE_SIZE = len(STATE_FEATURE_NAMES)  # 9 + 12 + 2 + 27 = 50
-
-
-def state_features(z: jax.Array) -> jax.Array:
-    """``z [..., Z_SIZE] -> [..., STATE_FEATURE_SIZE]``: poses relative to the gripper, openings, relation flags.
-
-    Order (see ``STATE_FEATURE_NAMES``): cube A, cube B, mug positions minus ``ee_pos``; their quaternions (wxyz);
-    drawer opening; gripper opening; the 27 relation flags of z in layout order.
-    """
-    if z.shape[-1] != L.Z_SIZE:
-        raise ValueError(f"state_features: z must have last dimension Z_SIZE={L.Z_SIZE}, got shape {z.shape}")
-    ee = z[..., L.EE_POS]
-    return jnp.concatenate([
-        z[..., L.CUBE_A_POS] - ee, z[..., L.CUBE_B_POS] - ee, z[..., L.MUG_POS] - ee,
-        z[..., L.CUBE_A_QUAT], z[..., L.CUBE_B_QUAT], z[..., L.MUG_QUAT],
-        z[..., L.DRAWER_OPENING:L.DRAWER_OPENING + 1], z[..., L.GRIPPER_OPENING:L.GRIPPER_OPENING + 1],
-        z[..., L.FLAG0:L.Z_SIZE],
-    ], axis=-1)
-
-
-def proprio_from_z(z: jax.Array) -> jax.Array:
-    """Simulation proprioception ``[ee_pos (3), gripper_opening (1)]`` (``LearnerConfig.proprio_dim = 4``)."""
-    return jnp.concatenate([z[..., L.EE_POS], z[..., L.GRIPPER_OPENING:L.GRIPPER_OPENING + 1]], axis=-1)
-
 
 # ---------------------------------------------------------------------------------------------------------------
 # the interface
@@ -72,12 +38,16 @@ def _no_params(key):
     return {}
 
 
-def make_state_encoder() -> Encoder:
+def make_feature_encoder(obs_shape: Sequence[int], fn: Callable[[jax.Array], jax.Array], feature_dim: int,
+                         obs_dtype=jnp.float32) -> Encoder:
+    """A parameter-free encoder: ``fn(obs [..., *obs_shape]) -> [..., feature_dim]``."""
+    obs_shape = tuple(int(s) for s in obs_shape)
+
     def apply(params, obs, key=None):
         del params, key
-        return state_features(obs)
+        return fn(obs)
 
-    return Encoder(_no_params, apply, (L.Z_SIZE,), jnp.float32, STATE_FEATURE_SIZE)
+    return Encoder(_no_params, apply, obs_shape, obs_dtype, int(feature_dim))
 
 
 def make_identity_encoder(obs_dim: int) -> Encoder:
@@ -164,24 +134,32 @@ def make_image_encoder(
     return Encoder(init, apply, (v, h, w, c), jnp.uint8, int(feature_dim))
 
 
+STATE_NEEDS_ENCODER = ("the 'state' encoder reads the simulator's scene vector, which the learner does not know: "
+                       "pass encoder=findjax.train.encoding.learner_encoder(cfg)")
+
+
 def make_encoder(kind: str, **kwargs) -> Encoder:
-    """``"state"`` | ``"image"`` (kwargs of :func:`make_image_encoder`) | ``"identity"`` (``obs_dim=``)."""
+    """``"image"`` (kwargs of :func:`make_image_encoder`) | ``"identity"`` (``obs_dim=``)."""
     if kind == "state":
-        return make_state_encoder()
+        raise ValueError(f"make_encoder: {STATE_NEEDS_ENCODER}")
     if kind == "image":
         return make_image_encoder(**kwargs)
     if kind == "identity":
         if "obs_dim" not in kwargs:
             raise ValueError("make_encoder('identity') needs obs_dim")
         return make_identity_encoder(kwargs["obs_dim"])
-    raise ValueError(f"make_encoder: unknown kind {kind!r}; known: state, image, identity")
+    raise ValueError(f"make_encoder: unknown kind {kind!r}; known: image, identity (state: passed in)")
 
 
-def encoder_from_config(cfg) -> Encoder:
-    """The encoder a :class:`findjax.rl.config.LearnerConfig` names."""
+def encoder_from_config(cfg, state: Encoder | None = None) -> Encoder:
+    """The encoder a :class:`findjax.rl.config.LearnerConfig` names; ``state``: the one to use for ``"state"``."""
     if cfg.encoder == "image":
         return make_image_encoder(cfg.image_shape, cfg.image_channels, cfg.image_strides, cfg.image_feature_dim,
                                   cfg.image_shift)
     if cfg.encoder == "identity":
         return make_identity_encoder(cfg.obs_dim)
-    return make_state_encoder()
+    if cfg.encoder == "state":
+        if state is None:
+            raise ValueError(f"LearnerConfig.encoder='state': {STATE_NEEDS_ENCODER}")
+        return state
+    raise ValueError(f"LearnerConfig.encoder={cfg.encoder!r} unknown; known: state, image, identity")

@@ -1,11 +1,13 @@
 """Residual REDQ learner in pure JAX: ensemble critic, residual actor, automatic temperature, critic gate.
 
-    learner = make_learner(cfg)                     # closes over the static LearnerConfig
+    learner = make_learner(cfg, encoder=enc)        # closes over the static LearnerConfig and the encoder
     hp = default_hparams(cfg)                       # traced hyperparameters
     state = learner.init(key, hp)                   # LearnerState (NamedTuple of arrays)
     state, metrics = learner.update(state, batch_fn, key, hp)   # batch_fn(key) -> Transition [B, ...]
     state, metrics = learner.update(state, batches, key, hp)    # or pre-sampled Transition [utd, B, ...]
 
+``encoder=`` may be left out for ``cfg.encoder`` ``"image"`` or ``"identity"``; ``"state"`` (a function of the
+simulator's scene vector) needs it passed in (:mod:`findjax.rl.encoders`).
 One ``update`` call runs ``cfg.utd`` critic updates as a ``lax.scan``, with one actor + temperature update after
 every ``cfg.actor_every`` of them (a nested scan, so no ``cond`` turns into both branches under ``vmap``). All of
 ``update``'s array arguments, ``hparams`` included, may carry a leading seed / sweep axis under ``jax.vmap``
@@ -39,7 +41,7 @@ from findjax.rl import adam as adam_lib
 from findjax.rl import losses as L
 from findjax.rl import networks
 from findjax.rl.config import ActionSpace, Hparams, LearnerConfig, default_hparams  # noqa: F401 (re-export)
-from findjax.rl.encoders import encoder_from_config
+from findjax.rl.encoders import Encoder, encoder_from_config
 from findjax.rl.language import make_language_projection
 from findjax.rl.losses import combine_actions, draw_heads  # noqa: F401 (re-export)
 from findjax.rl.replay import Transition
@@ -100,11 +102,12 @@ def polyak(target: Params, online: Params, tau) -> Params:
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None) -> Learner:
+def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None, encoder: Encoder | None = None) -> Learner:
     """The learner's pure functions. ``axis_name`` (default None: one device): average gradients and metrics over
-    that mapped axis (see the module docstring); ``cfg.batch_size`` is then the rows per device."""
+    that mapped axis (see the module docstring); ``cfg.batch_size`` is then the rows per device. ``encoder``: the
+    observation encoder (default: the one ``cfg`` names; ``cfg.encoder='state'`` needs it passed in)."""
     A = cfg.action_space.dim
-    enc = encoder_from_config(cfg)
+    enc = encoder_from_config(cfg) if encoder is None else encoder
     lang = make_language_projection(cfg.lang_dim)
     x_dim = enc.feature_dim + cfg.proprio_dim + lang.out_dim
     actor_net = networks.make_residual_actor(

@@ -57,11 +57,11 @@ def transition_spec(obs_shape, proprio_dim: int, act_dim: int, obs_dtype=jnp.flo
     )
 
 
-def spec_from_config(cfg) -> Transition:
-    """The transition spec a :class:`findjax.rl.config.LearnerConfig` implies."""
+def spec_from_config(cfg, encoder=None) -> Transition:
+    """The transition spec a :class:`findjax.rl.config.LearnerConfig` implies (``encoder``: as ``make_learner``'s)."""
     from findjax.rl.encoders import encoder_from_config
 
-    enc = encoder_from_config(cfg)
+    enc = encoder_from_config(cfg) if encoder is None else encoder
     return transition_spec(enc.obs_shape, cfg.proprio_dim, cfg.act_dim, enc.obs_dtype)
 
 

@@ -53,6 +53,7 @@ import numpy as np
 from findjax.rl import replay as R
 from findjax.rl.config import Hparams, LearnerConfig
 from findjax.rl.redq import make_learner
+from findjax.train.encoding import learner_encoder
 
 log = logging.getLogger(__name__)
 
@@ -144,8 +145,9 @@ class LearnerSide:
         if self.min_replay < 1:
             raise ValueError(f"LearnerSide.min_replay must be >= 1, got {min_replay}")
         self.insert_chunk = int(insert_chunk)
-        self.learner = make_learner(cfg)
-        self.spec = R.spec_from_config(cfg) if spec is None else spec
+        encoder = learner_encoder(cfg)
+        self.learner = make_learner(cfg, encoder=encoder)
+        self.spec = R.spec_from_config(cfg, encoder) if spec is None else spec
         self.online = R.init(self.spec, int(capacity))
         self.offline = R.init(self.spec, 1) if offline is None else offline
         key = jax.random.PRNGKey(seed)
@@ -452,7 +454,8 @@ class SimEnvSide:
         from findjax.agent.loop import LoopParams, make_loop
         from findjax.policy.base import Imperfection, make_base_policy
         from findjax.policy.residual import make_residual_policy
-        from findjax.rl import encoders as E
+        from findjax.sim import scene as L
+        from findjax.sim.features import proprio_from_z
         from findjax.sim.layouts import LayoutConfig
         from findjax.sim.workspace import Workspace
 
@@ -467,11 +470,11 @@ class SimEnvSide:
         self.loop_params = LoopParams() if loop_params is None else loop_params
         ws = Workspace() if ws is None else ws
         self.ws = ws
-        policy = make_residual_policy(make_learner(learner_cfg))
+        policy = make_residual_policy(make_learner(learner_cfg, encoder=learner_encoder(learner_cfg)))
         base_reset, base_act = make_base_policy(Imperfection() if imperfection is None else imperfection)
 
         def action_fn(a_base, z, task, key, params, hp):
-            a_exec, _ = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, True)
+            a_exec, _ = policy.act(params, z, proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, True)
             return a_exec
 
         loop_init, loop_step = make_loop(ws, self.W, base_reset, base_act,
@@ -487,7 +490,8 @@ class SimEnvSide:
             return jax.lax.scan(body, state, jax.random.split(key, self.T))
 
         self._chunk = jax.jit(chunk)
-        self._proprio_from_z = lambda z: np.concatenate([z[..., 23:26], z[..., 22:23]], axis=-1)
+        ee, g = L.EE_POS, L.GRIPPER_OPENING
+        self._proprio_from_z = lambda z: np.concatenate([z[..., ee], z[..., g:g + 1]], axis=-1)
         key = jax.random.PRNGKey(seed)
         self._key, k0 = jax.random.split(key)
         self.state = jax.jit(loop_init)(k0, self.loop_params, curriculum)

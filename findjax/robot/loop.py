@@ -311,6 +311,7 @@ class RobotEnvSide:
         from findjax.io.lerobot import DatasetWriter
         from findjax.policy.residual import make_residual_policy
         from findjax.rl.redq import make_learner
+        from findjax.train.encoding import learner_encoder
 
         if config.obs_mode not in OBS_MODES:
             raise ValueError(f"RobotLoopConfig.obs_mode must be one of {OBS_MODES}, got {config.obs_mode!r}")
@@ -353,7 +354,7 @@ class RobotEnvSide:
                                         else "franka_panda")
         else:
             self._restore(resume, root, fps)
-        rpol = make_residual_policy(make_learner(learner_cfg))
+        rpol = make_residual_policy(make_learner(learner_cfg, encoder=learner_encoder(learner_cfg)))
         explore = bool(config.explore)
 
         def act(params, obs, proprio, task, a_base, key, hp):

@@ -1,4 +1,5 @@
-"""The scene-state vector z: one documented layout, read by feasibility, the judge, the learner and the robot path.
+"""The scene-state vector z: one documented layout, read by feasibility, the judge, the learner's features
+(``features.py``) and the robot path.
 
 z is a float32 vector of length ``Z_SIZE`` per workspace. Poses are in the world frame (metres, quaternions
 w-x-y-z). Relation flags are 0.0 / 1.0 floats computed by ``findjax.sim.workspace.Workspace.scene_state`` with the thresholds

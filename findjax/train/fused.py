@@ -38,14 +38,15 @@ from findjax.agent import curriculum as C
 from findjax.agent.loop import LoopParams, LoopState, make_loop
 from findjax.policy.base import Imperfection, make_base_policy
 from findjax.policy.residual import make_residual_policy
-from findjax.rl import encoders as E
 from findjax.rl import replay as R
-from findjax.sim import scene as L
 from findjax.rl.config import Hparams, LearnerConfig, ee_pose_space
 from findjax.rl.redq import LearnerState, make_learner
+from findjax.sim import scene as L
+from findjax.sim.features import proprio_from_z
 from findjax.sim.layouts import LayoutConfig
 from findjax.sim.workspace import SimConfig, Workspace
 from findjax.tasks import NUM_TASKS
+from findjax.train.encoding import learner_encoder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,12 +138,12 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
     ``findjax.train.sharding.make_sharded_train`` rather than calling this with an axis name yourself."""
     ws = Workspace(cfg.sim) if ws is None else ws
     W = cfg.num_workspaces
-    learner = make_learner(cfg.learner, axis_name=axis_name)
+    learner = make_learner(cfg.learner, axis_name=axis_name, encoder=learner_encoder(cfg.learner))
     policy = make_residual_policy(learner)
     base_reset, base_act = make_base_policy(cfg.imperfection)
 
     def action_fn(a_base, z, task, key, params, hp):
-        a_exec, info = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, True)
+        a_exec, info = policy.act(params, z, proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, True)
         return a_exec
 
     loop_init, loop_step = make_loop(ws, W, base_reset, base_act, layout=cfg.layout, window=curriculum_window(cfg),
@@ -171,9 +172,9 @@ def make_train(cfg: TrainConfig, ws: Workspace | None = None, axis_name=None):
         online = R.insert(st.online, completed, st.has_pending)
         # this step's transitions (reward and done known now; next base action next step)
         pending = R.Transition(
-            obs=z, proprio=E.proprio_from_z(z), task=jnp.maximum(ev.task, 0), base_action=a_base, action=a_exec,
+            obs=z, proprio=proprio_from_z(z), task=jnp.maximum(ev.task, 0), base_action=a_base, action=a_exec,
             reward=ev.reward * ev.ended, done=ev.ended.astype(jnp.float32), next_obs=z_post,
-            next_proprio=E.proprio_from_z(z_post), next_base_action=a_base,
+            next_proprio=proprio_from_z(z_post), next_base_action=a_base,
         )
         st = st._replace(loop=loop, online=online, pending=pending, has_pending=ev.task >= 0,
                          env_steps=st.env_steps + 1)

@@ -31,12 +31,13 @@ from findjax.io.checkpoint import CheckpointManager
 from findjax.io.metrics import MetricLogger
 from findjax.policy.base import make_base_policy
 from findjax.policy.residual import make_residual_policy
-from findjax.rl import encoders as E
 from findjax.rl.config import Hparams
 from findjax.rl.redq import make_learner
+from findjax.sim.features import proprio_from_z
 from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.config import ConfigError, Resolved, merge, parse_overrides, resolve, to_jsonable
+from findjax.train.encoding import learner_encoder
 from findjax.train.fused import check_replay_fits, curriculum_window, make_train, schedule
 
 # key streams of a member, apart from one another: fold_in(seed key, stream), then fold_in(., index)
@@ -112,12 +113,12 @@ class Trainer:
         over = _over_members if num_members == 1 else jax.vmap
         self.init = jax.jit(over(init))
         self.chunk = jax.jit(over(chunk), donate_argnums=0)
-        learner = make_learner(cfg.learner)
+        learner = make_learner(cfg.learner, encoder=learner_encoder(cfg.learner))
         policy = make_residual_policy(learner)
         self.base_policy = base_reset, base_act = make_base_policy(cfg.imperfection)
 
         def action_fn(a_base, z, task, key, params, hp):  # the deterministic residual policy, gate included
-            a, _ = policy.act(params, z, E.proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, False)
+            a, _ = policy.act(params, z, proprio_from_z(z), jnp.maximum(task, 0), a_base, key, hp, False)
             return a
 
         self.evaluate = None  # run.eval_rollouts = 0: no independent evaluation (nothing traced or compiled)

@@ -33,6 +33,7 @@ from findjax.agent.loop import LoopState
 from findjax.rl import replay as R
 from findjax.rl.config import LearnerConfig
 from findjax.rl.redq import make_learner
+from findjax.train.encoding import learner_encoder
 from findjax.train.fused import TrainConfig, TrainState, curriculum_window, make_train
 
 AXIS = "workspaces"
@@ -183,7 +184,8 @@ def make_sharded_update(cfg: LearnerConfig, mesh: Mesh):
     ``state`` replicated and pre-sampled ``batches`` [utd, B, ...] of the global batch size B (rows sharded), or a
     ``batch_fn`` is not supported here (inside the training chunk each device samples its own replay)."""
     name, d = _axis(mesh)
-    learner = make_learner(local_learner_config(cfg, d), axis_name=name)
+    lcfg = local_learner_config(cfg, d)
+    learner = make_learner(lcfg, axis_name=name, encoder=learner_encoder(lcfg))
 
     def update(state, batches, key, hp):
         if not isinstance(batches, R.Transition):
