@@ -4,8 +4,8 @@
 (the image encoder's DrQ random shift); ``None`` is the deterministic path used to act and for targets' inputs.
 
 - ``"state"``: the simulation's default, a fixed function of the scene vector z with no parameters. The learner
-  does not know z's layout: the caller passes that encoder in (``findjax.train.encoding.learner_encoder(cfg)``
-  builds it with :func:`make_feature_encoder` over ``findjax.sim.features.state_features``).
+  does not know z's layout: the caller passes that encoder in (``learner_encoder(cfg)`` in ``train/encoding.py``
+  builds it with :func:`make_feature_encoder` over ``state_features`` of ``sim/features.py``).
 - ``"image"``: a small CNN in pure JAX over the two camera views, ``obs`` uint8 ``[..., V, H, W, C]``; one conv
   tower per view (DrQ's: 3x3 convs, 32 channels, strides 2-1-1-1, ReLU), the flattened towers concatenated, then
   linear -> LayerNorm -> tanh. Trained through the critic loss (the learner stops its gradient in the actor loss).
@@ -134,14 +134,14 @@ def make_image_encoder(
     return Encoder(init, apply, (v, h, w, c), jnp.uint8, int(feature_dim))
 
 
-STATE_NEEDS_ENCODER = ("the 'state' encoder reads the simulator's scene vector, which the learner does not know: "
-                       "pass encoder=findjax.train.encoding.learner_encoder(cfg)")
+_STATE_NEEDS_ENCODER = ("the 'state' encoder reads the simulator's scene vector, which the learner does not know: "
+                       "pass encoder=learner_encoder(cfg) (train/encoding.py)")
 
 
 def make_encoder(kind: str, **kwargs) -> Encoder:
     """``"image"`` (kwargs of :func:`make_image_encoder`) | ``"identity"`` (``obs_dim=``)."""
     if kind == "state":
-        raise ValueError(f"make_encoder: {STATE_NEEDS_ENCODER}")
+        raise ValueError(f"make_encoder: {_STATE_NEEDS_ENCODER}")
     if kind == "image":
         return make_image_encoder(**kwargs)
     if kind == "identity":
@@ -160,6 +160,6 @@ def encoder_from_config(cfg, state: Encoder | None = None) -> Encoder:
         return make_identity_encoder(cfg.obs_dim)
     if cfg.encoder == "state":
         if state is None:
-            raise ValueError(f"LearnerConfig.encoder='state': {STATE_NEEDS_ENCODER}")
+            raise ValueError(f"LearnerConfig.encoder='state': {_STATE_NEEDS_ENCODER}")
         return state
     raise ValueError(f"LearnerConfig.encoder={cfg.encoder!r} unknown; known: state, image, identity")

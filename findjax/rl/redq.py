@@ -8,6 +8,7 @@
 
 ``encoder=`` may be left out for ``cfg.encoder`` ``"image"`` or ``"identity"``; ``"state"`` (a function of the
 simulator's scene vector) needs it passed in (:mod:`findjax.rl.encoders`).
+
 One ``update`` call runs ``cfg.utd`` critic updates as a ``lax.scan``, with one actor + temperature update after
 every ``cfg.actor_every`` of them (a nested scan, so no ``cond`` turns into both branches under ``vmap``). All of
 ``update``'s array arguments, ``hparams`` included, may carry a leading seed / sweep axis under ``jax.vmap``
