@@ -286,7 +286,7 @@ def _cmd_robot(args) -> int:
     try:
         summary = robot_loop.run_robot(robot, agent, client, args.out, args.episodes, config=cfg, channel=channel,
                                        seed=args.seed, async_config=AsyncConfig(max_ahead=args.max_ahead),
-                                       min_replay=args.min_replay, resume=args.resume)
+                                       min_replay=args.min_replay, resume=args.resume, learner_mode=args.learner)
     except FileExistsError as err:
         raise SystemExit(f"findjax robot: {err}") from None
     except (robot_loop.NeedsPerson, robot_loop.PolicyServerLost) as err:
@@ -325,6 +325,9 @@ def _robot_args(p) -> None:
     p.add_argument("--no-images", action="store_true", help="leave camera views out of the dataset")
     p.add_argument("--max-ahead", type=int, default=2000, help="env steps the collector may run ahead of the learner")
     p.add_argument("--min-replay", type=int, default=None, help="transitions before the learner starts")
+    p.add_argument("--learner", choices=("process", "thread"), default="process",
+                   help="where the residual learner runs: its own process (its updates never hold up the "
+                        "collector's XLA work; see BENCHMARKS.md, the robot loop) or a thread of this one")
     p.add_argument("--auto-recover", action="store_true", help="--sim: re-lay out the scene when nothing is feasible")
     p.add_argument("--commands", default=None, help="also read commands appended to this file")
     p.add_argument("--no-stdin", action="store_true", help="do not read commands from stdin")
@@ -461,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     rb = sub.add_parser("robot", parents=[sim], help="FIND on a robot: pi0.5 + VLM agent + residual learner (async)",
                         description="FIND's loop on a robot (a real Franka, or --sim for one simulated "
                                     "workspace): pi0.5 over openpi's protocol, a VLM agent over an "
-                                    "OpenAI-compatible API, the residual learner in its own thread.")
+                                    "OpenAI-compatible API, the residual learner in its own process.")
     _robot_args(rb)
     rb.set_defaults(fn=_cmd_robot)
 

@@ -1,7 +1,7 @@
 """A small ``--sim`` robot run in its own process, for tests that kill it: SimRobot + fake pi0.5 and VLM servers on
 loopback + the async learner, checkpointed every ``--checkpoint-every`` episodes.
 
-    python tests/robot_child.py OUT EPISODES [--resume] [--checkpoint-every N]
+    python tests/robot_child.py OUT EPISODES [--resume] [--checkpoint-every N] [--learner thread|process]
 
 Prints the run's summary as one JSON line at the end.
 """
@@ -54,6 +54,7 @@ def main() -> None:
     ap.add_argument("episodes", type=int)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--checkpoint-every", type=int, default=1)
+    ap.add_argument("--learner", choices=RL.LEARNER_MODES, default="thread")
     a = ap.parse_args()
     os.environ["FINDJAX_TEST_CHILD_VLM_KEY"] = "sk-child"
     robot = SimRobot(convention="ee_pose", image_size=(32, 32), seed=0, home_steps=5)
@@ -67,7 +68,7 @@ def main() -> None:
                                    timeout_s=5.0, retry_backoff_s=0.01))
         s = RL.run_robot(robot, agent, client, a.out, a.episodes, config=cfg, learner_cfg=LCFG,
                          hparams=default_hparams(LCFG), async_config=AsyncConfig(max_ahead=2000), capacity=512,
-                         min_replay=8, resume=a.resume)
+                         min_replay=8, resume=a.resume, learner_mode=a.learner)
     s.pop("records", None)
     print("SUMMARY " + json.dumps(RL._jsonable(s)), flush=True)
 

@@ -98,10 +98,26 @@ class RobotCheckpoints:
     def exists(self) -> bool:
         return self.dir.is_dir() and (bool(self.episodes.steps()) or bool(self.learner.steps()))
 
-    def load(self, learner_side) -> dict | None:
-        """Restore ``learner_side`` (a :class:`~findjax.robot.learner.LearnerSide`) in place from the newest
-        learner file; returns ``{"env": ..., "meta": ..., "requeue": [transitions], "learner_episode": k}`` (``env``
-        None when no episode finished), or None when nothing was checkpointed."""
+    def _learner_step(self, last_ep: int | None) -> int | None:
+        step = self.learner.latest()
+        if step is not None and last_ep is not None and step - 1 > last_ep:
+            return None  # a learner file newer than every episode file cannot be matched to the records
+        return step
+
+    def restore_learner(self, learner_side) -> bool:
+        """Restore ``learner_side`` (a :class:`~findjax.robot.learner.LearnerSide`) in place from the learner file
+        :meth:`load` resumes from (the learner process's half of a resume); False when there is none."""
+        step = self._learner_step(self.episodes.latest())
+        if step is None:
+            return False
+        _restore_into(learner_side, self.learner.restore(step))
+        return True
+
+    def load(self, learner_side=None) -> dict | None:
+        """Restore ``learner_side`` (a :class:`~findjax.robot.learner.LearnerSide`; None: leave the learner to
+        :meth:`restore_learner` in its own process) in place from the newest learner file; returns ``{"env": ...,
+        "meta": ..., "requeue": [transitions], "learner_episode": k}`` (``env`` None when no episode finished), or
+        None when nothing was checkpointed."""
         last_ep = self.episodes.latest()
         env = meta = None
         if last_ep is not None:
@@ -109,20 +125,11 @@ class RobotCheckpoints:
             env, meta = r.tree["env"], r.meta
         requeue: list[R.Transition] = []
         learner_episode = -1
-        step = self.learner.latest()
-        if step is not None and last_ep is not None and step - 1 > last_ep:
-            step = None  # a learner file newer than every episode file cannot be matched to the records
+        step = self._learner_step(last_ep)
         if step is not None:
-            like = {"state": learner_side.state, "key": learner_side._key}
             r = self.learner.restore(step)
-            import jax
-
-            learner_side.state = jax.tree_util.tree_map(
-                lambda ref, v: jax.numpy.asarray(v, ref.dtype) if hasattr(ref, "dtype") else v,
-                like["state"], _rebuild(like["state"], r.tree["state"]))
-            learner_side._key = jax.numpy.asarray(r.tree["key"], like["key"].dtype)
-            learner_side.online = _untrim_replay(r.tree["replay"], learner_side.online)
-            learner_side.updates, learner_side.inserted = int(r.meta["updates"]), int(r.meta["inserted"])
+            if learner_side is not None:
+                _restore_into(learner_side, r)
             learner_episode = int(r.meta["episode"])
             requeue += _unstack(r.tree["pending"])
         if last_ep is None and step is None:
@@ -131,6 +138,18 @@ class RobotCheckpoints:
             if learner_episode < s <= (last_ep if last_ep is not None else -1):
                 requeue += _unstack(self.episodes.restore(s).tree["transitions"])
         return {"env": env, "meta": meta or {}, "requeue": requeue, "learner_episode": learner_episode}
+
+
+def _restore_into(learner_side, r) -> None:
+    import jax
+
+    like = {"state": learner_side.state, "key": learner_side._key}
+    learner_side.state = jax.tree_util.tree_map(
+        lambda ref, v: jax.numpy.asarray(v, ref.dtype) if hasattr(ref, "dtype") else v,
+        like["state"], _rebuild(like["state"], r.tree["state"]))
+    learner_side._key = jax.numpy.asarray(r.tree["key"], like["key"].dtype)
+    learner_side.online = _untrim_replay(r.tree["replay"], learner_side.online)
+    learner_side.updates, learner_side.inserted = int(r.meta["updates"]), int(r.meta["inserted"])
 
 
 def _rebuild(like: Any, tree: Any) -> Any:

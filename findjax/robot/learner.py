@@ -372,6 +372,9 @@ class AsyncLoop:
         with self.learner_lock:
             return len(self._take(None, wait=False))
 
+    def close(self) -> None:
+        """Nothing to release (the threads end with :meth:`run`); ``ProcessAsyncLoop.close`` stops its process."""
+
     # -- driver ---------------------------------------------------------------------------------------------------
     def run(self, episodes: int | None = None, env_steps: int | None = None, updates: int | None = None,
             timeout_s: float | None = None) -> dict:

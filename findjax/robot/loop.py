@@ -729,16 +729,32 @@ class RobotEnvSide:
 # ---------------------------------------------------------------------------------------------------------------
 # the run
 # ---------------------------------------------------------------------------------------------------------------
+def _summary_after_stop(loop) -> dict:
+    if loop is None:
+        return {}
+    try:
+        return loop.summary()
+    except Exception as err:  # noqa: BLE001 - a dead learner process: the counters it left
+        log.error("summary after the stop incomplete: %s: %s", type(err).__name__, err)
+        return {}
+
+
+LEARNER_MODES = ("thread", "process")
+
+
 def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
               config: RobotLoopConfig = RobotLoopConfig(), learner_cfg: LearnerConfig | None = None,
               hparams=None, async_config=None, channel: InterventionChannel | None = None,
               capacity: int = 100_000, min_replay: int | None = None, seed: int = 0,
-              limits: SafetyLimits | None = None, resume: bool = False) -> dict:
+              limits: SafetyLimits | None = None, resume: bool = False, learner_mode: str = "thread",
+              learner_process: dict | None = None) -> dict:
     """Run the robot loop until ``episodes`` episodes (in all: a resumed run counts those it already has) through
     the async collector/learner loop; returns a summary (also written to ``out/summary.json``). Ctrl-C or ``q``
     stops safely and returns ``interrupted: true`` / ``quit: true``. Every finished episode and every stop
     (clean or not) is checkpointed under ``out/checkpoints`` (``findjax.robot.checkpoint``); ``resume=True``
-    goes on from there."""
+    goes on from there. ``learner_mode``: ``"thread"`` (the learner in a thread of this process) or ``"process"``
+    (in its own process, ``findjax.robot.learner_process``; ``learner_process``: keyword arguments of its
+    ``LearnerProcess``)."""
     from findjax.rl.config import default_hparams
     from findjax.robot.checkpoint import RobotCheckpoints
     from findjax.robot.learner import AsyncConfig, AsyncLoop, LearnerSide
@@ -748,11 +764,20 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
     convention = client.action_convention
     learner_cfg = learner_cfg or robot_learner_config(config.obs_mode, convention, config.obs_image_size)
     hparams = default_hparams(learner_cfg) if hparams is None else hparams
-    learner = LearnerSide(learner_cfg, hparams, capacity=capacity, min_replay=min_replay, seed=seed)
+    if learner_mode not in LEARNER_MODES:
+        raise ValueError(f"learner_mode must be one of {LEARNER_MODES}, got {learner_mode!r}")
     ckpt = RobotCheckpoints(out, every=config.checkpoint_every)
+    if learner_mode == "process":
+        from findjax.robot.learner_process import LearnerProcess
+
+        learner = LearnerProcess(learner_cfg, hparams, capacity=capacity, min_replay=min_replay, seed=seed,
+                                 resume_dir=out if resume else None, **(learner_process or {}))
+    else:
+        learner = LearnerSide(learner_cfg, hparams, capacity=capacity, min_replay=min_replay, seed=seed)
     restored = None
-    if resume:
-        restored = ckpt.load(learner) or {"env": None, "meta": {}, "requeue": [], "learner_episode": -1}
+    if resume:  # the learner process restores its own half (RobotCheckpoints.restore_learner) when it starts
+        restored = (ckpt.load(learner if learner_mode == "thread" else None)
+                    or {"env": None, "meta": {}, "requeue": [], "learner_episode": -1})
         if not (out / "dataset").exists() and not ckpt.exists():
             log.warning("--resume: %s holds no run yet; starting one", out)
     elif ckpt.exists():
@@ -767,33 +792,44 @@ def run_robot(robot, agent, client, out: str | os.PathLike, episodes: int, *,
         if (k + 1) % config.checkpoint_every == 0:
             ckpt.save_learner(k, loop.snapshot())
 
-    loop = AsyncLoop(env, learner, async_config or AsyncConfig(), after_episode=after_episode)
-    if restored is not None:
-        loop.preload(restored["requeue"])
+    loop = None
     interrupted, error = False, None
     remaining = max(0, int(episodes) - done)
     try:
+        if learner_mode == "process":
+            from findjax.robot.learner_process import ProcessAsyncLoop
+
+            loop = ProcessAsyncLoop(env, learner, async_config or AsyncConfig(), after_episode=after_episode)
+        else:
+            loop = AsyncLoop(env, learner, async_config or AsyncConfig(), after_episode=after_episode)
+        if restored is not None:
+            loop.preload(restored["requeue"])
         summary = loop.run(episodes=remaining) if remaining else loop.summary(0.0)
     except KeyboardInterrupt:
         interrupted = True
-        summary = loop.summary()
+        summary = _summary_after_stop(loop)
         log.warning("interrupted: robot stopped, logs and dataset closed")
     except BaseException as err:
         error = err
-        summary = loop.summary()
+        summary = _summary_after_stop(loop)
     finally:
         env.safe_stop()
         kept = 0
         try:
             env.finish()
-            kept = loop.drain()  # a stop before the learner drained: every collected transition into the replay
+            if loop is not None:
+                kept = loop.drain()  # a stop before the learner drained: every collected transition into the replay
             env.save_checkpoint()
-            ckpt.save_learner(len(env.records) - 1, loop.snapshot())
+            if loop is not None:
+                ckpt.save_learner(len(env.records) - 1, loop.snapshot())
         except Exception as err:  # noqa: BLE001 - the run's own error (if any) matters more
             log.error("final checkpoint failed: %s: %s", type(err).__name__, err)
             if error is None:
                 error = err
-        env.close()
+        finally:
+            if loop is not None:
+                loop.close()
+            env.close()
     summary.update(interrupted=interrupted, quit=env.quit_requested, error=None if error is None else f"{type(error).__name__}: {error}",
                    next_step=None if error is None else NEXT_STEP.get(type(error).__name__),
                    records=env.records, out=str(out), audit=str(env.audit_path), dataset=str(out / "dataset"),
