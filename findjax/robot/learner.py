@@ -30,6 +30,9 @@ Threads and queues:
   between two learner steps (``learner_lock``); ``after_episode(loop, records)`` runs in the collector thread after
   each episode; :meth:`AsyncLoop.preload` queues a resumed run's transitions before the threads start.
 
+``findjax.robot.learner_process.ProcessAsyncLoop`` is this loop with the learner in its own process (what
+``findjax robot`` uses): the same collector, FIFO order, latest-only parameters and pause rule.
+
 The environment side decides what an "episode" is and what a transition holds: :class:`SimEnvSide` (here) drives
 one or a few MJX workspaces through the reset-free loop of ``findjax.agent.loop`` (the default imperfect base
 policy, the gated residual policy, the exact oracle judge and the curriculum, all inside one jitted chunk);
@@ -183,6 +186,13 @@ class LearnerSide:
             valid = np.arange(c) < m
             self.online = self._insert(self.online, batch, valid)
             self.inserted += m
+
+    def warm(self) -> None:
+        """Compile the insert and update programs now (one call each, results discarded; nothing changes)."""
+        c = self.insert_chunk
+        zeros = R.Transition(*(np.zeros((c,) + tuple(x.shape), x.dtype) for x in self.spec))
+        jax.block_until_ready(self._insert(self.online, zeros, np.zeros(c, bool)))
+        jax.block_until_ready(self._update(self.state, self.offline, self.online, self._key, self.hparams))
 
     def update(self) -> dict:
         self._key, k = jax.random.split(self._key)

@@ -91,6 +91,7 @@ class _Child:
             from findjax.robot.checkpoint import RobotCheckpoints
 
             RobotCheckpoints(spec["resume_dir"]).restore_learner(self.L)
+        self.L.warm()  # compile before the robot moves: no compile stall once the replay fills
         self.buf = np.frombuffer(ch["params_buf"], np.uint8)
         self.next_seq = 0
         self._counters()
