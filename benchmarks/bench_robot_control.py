@@ -86,7 +86,8 @@ def main() -> None:
     a = ap.parse_args()
     from findjax.robot import learner_process as LP
 
-    cores = {"auto": "auto", "none": None}.get(a.process_cores) or [int(c) for c in a.process_cores.split(",")]
+    named = {"auto": "auto", "none": None}
+    cores = named[a.process_cores] if a.process_cores in named else [int(c) for c in a.process_cores.split(",")]
     flags = {"default": LP.CPU_THREAD_FLAGS, "none": None}.get(a.process_xla_flags, a.process_xla_flags)
     process_kw = {"cpu_cores": cores, "nice": a.process_nice, "cpu_threads_flags": flags}
     settings = [{"on": "thread"}.get(x, x) for x in a.settings.split(",")]

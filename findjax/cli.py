@@ -326,8 +326,8 @@ def _robot_args(p) -> None:
     p.add_argument("--max-ahead", type=int, default=2000, help="env steps the collector may run ahead of the learner")
     p.add_argument("--min-replay", type=int, default=None, help="transitions before the learner starts")
     p.add_argument("--learner", choices=("process", "thread"), default="process",
-                   help="where the residual learner runs: its own process (its updates never hold up the "
-                        "collector's XLA work; see BENCHMARKS.md, the robot loop) or a thread of this one")
+                   help="where the residual learner runs: its own process (the collector keeps its control "
+                        "rate; BENCHMARKS.md, the robot loop) or a thread of this process")
     p.add_argument("--auto-recover", action="store_true", help="--sim: re-lay out the scene when nothing is feasible")
     p.add_argument("--commands", default=None, help="also read commands appended to this file")
     p.add_argument("--no-stdin", action="store_true", help="do not read commands from stdin")

@@ -70,5 +70,9 @@ def test_killed_learner_process_is_reported_and_resume_restores_it(finished_run)
         assert not any(t.is_alive() for t in loop._threads)
         with pytest.raises(P.LearnerProcessDied):
             loop.snapshot()
+        # a child killed while writing its parameters leaves their lock taken: reading them fails, never hangs
+        learner._ch["params_lock"].acquire(timeout=1.0)
+        with pytest.raises(P.LearnerProcessDied, match="exited"):
+            learner.latest(newer_only=False)
     finally:
         loop.close()

@@ -372,11 +372,19 @@ class LearnerProcess:
 
     def latest(self, newer_only: bool = True):
         """``(version, params)`` of the newest published set (device arrays), or None when it was taken already."""
-        with self._ch["params_lock"]:
+        lock = self._ch["params_lock"]
+        deadline = time.monotonic() + self.reply_timeout_s
+        while not lock.acquire(timeout=0.05):  # a child killed while writing never releases it
+            self.check_alive()
+            if time.monotonic() > deadline:
+                raise LearnerProcessDied(f"the learner process held its parameters for over {self.reply_timeout_s:g} s")
+        try:
             v = int(self._ch["version"].value)
             if newer_only and v <= self._taken_version:
                 return None
             raw = np.frombuffer(self._ch["params_buf"], np.uint8).copy()
+        finally:
+            lock.release()
         if newer_only:
             self._taken_version = v
             self.takes += v > 0
