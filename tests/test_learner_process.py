@@ -63,6 +63,10 @@ def test_killed_learner_process_is_reported_and_resume_restores_it(finished_run)
     try:
         # the child restored the checkpoint written from the first process's snapshot
         assert learner.replay_size == N_EP * LEN and learner.updates == finished_run["summary"]["updates"]
+        # Ctrl-C reaches the whole process group: the learner process leaves it to the parent and keeps answering
+        os.kill(learner.proc.pid, signal.SIGINT)
+        assert learner.snapshot()["updates"] == learner.updates == finished_run["summary"]["updates"]
+        assert learner.proc.is_alive()
         threading.Timer(1.0, os.kill, (learner.proc.pid, signal.SIGKILL)).start()
         with pytest.raises(P.LearnerProcessDied, match="exited with code -9") as info:
             loop.run(episodes=10 ** 6, timeout_s=120)

@@ -16,7 +16,8 @@ Across the boundary only numpy arrays and plain Python values travel:
   FIFO blocks the collector (checked against the child's liveness, at most ``put_timeout_s``);
 - parameters: one shared-memory block holding the newest set (latest-only: the child overwrites it under a lock
   after every ``publish_every`` updates; the collector copies it out at an episode start when its version is new);
-- counters (transitions taken in, replay size, updates) in shared memory; commands (snapshot, drain, metrics,
+- counters (transitions taken in, replay size, updates) in shared memory; before :meth:`ProcessAsyncLoop.run`
+  the child only takes transitions in (no updates); commands (snapshot, drain, metrics,
   close) on a pipe, answered by the child between two of its steps, each reply awaited at most ``reply_timeout_s``.
 
 The collector keeps every transition it sent until the child reports it in the replay, so a snapshot's pending
@@ -32,6 +33,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -63,6 +65,7 @@ def _child_main(spec: dict, ch: dict) -> None:
     """The learner process: build the LearnerSide, publish version 0, then insert / update / publish, answering
     commands between steps, until ``close`` or the parent's death."""
     conn = ch["conn"]
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops the run, then closes this one
     try:
         if spec["cpu_cores"]:
             os.sched_setaffinity(0, spec["cpu_cores"])
@@ -182,7 +185,7 @@ class _Child:
                 conn.poll(poll)
                 continue
             draining = bool(ch["draining"].value)
-            if not L.ready() or draining:
+            if not L.ready() or draining or not ch["go"].value:  # no updates before the run starts
                 self._take(None, wait=True)
                 continue
             self._take(spec["steps_per_update"], wait=False)
@@ -260,7 +263,7 @@ class LearnerProcess:
         q = lambda: ctx.RawValue("q", 0)  # noqa: E731
         self._ch = {"fifo": ctx.Queue(self.fifo_size), "errors": ctx.Queue(), "params_buf": ctx.RawArray("B", max(1, nbytes)),
                     "params_lock": ctx.Lock(), "version": q(), "consumed": q(), "replay_size": q(), "updates": q(),
-                    "inserted": q(), "hold": q(), "held": q(), "draining": q(), "reached": q(), "max_updates": ctx.RawValue("q", -1)}
+                    "inserted": q(), "go": q(), "hold": q(), "held": q(), "draining": q(), "reached": q(), "max_updates": ctx.RawValue("q", -1)}
         self._conn, child_conn = ctx.Pipe()
         hp = jax.tree_util.tree_map(np.asarray, self.hparams)
         spec = {"cfg": self.cfg, "hparams": hp, "capacity": self.capacity, "min_replay": self.min_replay,
@@ -511,6 +514,7 @@ class ProcessAsyncLoop(AsyncLoop):
         P = self.learner
         try:
             P.set("max_updates", -1 if self._targets.get("updates") is None else self._targets["updates"])
+            P.set("go", 1)
             while not self.stop_event.is_set():
                 P.check_alive()
                 c = self._sync()
