@@ -261,9 +261,11 @@ class LearnerProcess:
         ctx = mp.get_context("spawn")
         nbytes = sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d in self._params_spec)
         q = lambda: ctx.RawValue("q", 0)  # noqa: E731
-        self._ch = {"fifo": ctx.Queue(self.fifo_size), "errors": ctx.Queue(), "params_buf": ctx.RawArray("B", max(1, nbytes)),
-                    "params_lock": ctx.Lock(), "version": q(), "consumed": q(), "replay_size": q(), "updates": q(),
-                    "inserted": q(), "go": q(), "hold": q(), "held": q(), "draining": q(), "reached": q(), "max_updates": ctx.RawValue("q", -1)}
+        self._ch = {"fifo": ctx.Queue(self.fifo_size), "errors": ctx.Queue(),
+                    "params_buf": ctx.RawArray("B", max(1, nbytes)), "params_lock": ctx.Lock(),
+                    "max_updates": ctx.RawValue("q", -1),
+                    **{k: q() for k in ("version", "consumed", "replay_size", "updates", "inserted", "go", "hold",
+                                        "held", "draining", "reached")}}
         self._conn, child_conn = ctx.Pipe()
         hp = jax.tree_util.tree_map(np.asarray, self.hparams)
         spec = {"cfg": self.cfg, "hparams": hp, "capacity": self.capacity, "min_replay": self.min_replay,
