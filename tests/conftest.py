@@ -128,7 +128,9 @@ def tiny_trainer():
 
 @pytest.fixture(scope="session")
 def tiny_sweep_trainer():
-    """The tiny run's programs over a sweep of tiny_run.SWEEP_MEMBERS members (tests/tiny_run.py), one per process."""
+    """The tiny run's programs over a sweep of tiny_run.SWEEP_MEMBERS members (tests/tiny_run.py), one per process:
+    test_sweep.py and test_study.py run in the same process (see the scheduling below), so its chunk and init are
+    traced and compiled once for both."""
     from tiny_run import make_sweep_trainer
 
     return make_sweep_trainer()
@@ -140,20 +142,22 @@ LOOP_WORKSPACES, LOOP_STEPS = 4, 250  # the persistent loop's tests: 4 workspace
 class LoopProgram:
     """The persistent loop of LOOP_WORKSPACES workspaces with the perfect scripted base: its jitted init and step,
     shared by test_agent_loop.py and test_loop_switches.py (one process, see the scheduling below). The LoopParams
-    and the curriculum are arguments, so every switch's setting runs on the same two compiled programs."""
+    and the curriculum are arguments, so every switch's setting runs on the same two compiled programs;
+    ``per_workspace_history`` (static: the curriculum's shape) is the one switch that needs programs of its own."""
 
-    def __init__(self, ws):
+    def __init__(self, ws, per_workspace_history=False):
         from findjax.agent.loop import make_loop
         from findjax.policy.base import Imperfection, make_base_policy
 
         reset, act = make_base_policy(Imperfection.perfect())
         self.W = LOOP_WORKSPACES
-        init, step = make_loop(ws, self.W, reset, act)
+        self.scopes = self.W if per_workspace_history else 1
+        init, step = make_loop(ws, self.W, reset, act, per_workspace_history=per_workspace_history)
         self.init = jax.jit(init)
         self.step = jax.jit(step)
 
     def run(self, key, params=None, steps=LOOP_STEPS, state=None):
-        """``steps`` loop steps from ``init`` (an empty shared history) or from ``state``: the final state, then
+        """``steps`` loop steps from ``init`` (empty histories) or from ``state``: the final state, then
         stacked [steps, W]: the events, the scene after each step, and the state's task and z_pre after it (the
         task a workspace works on and the scene its episode started on)."""
         import numpy as np
@@ -163,7 +167,7 @@ class LoopProgram:
 
         params = LoopParams() if params is None else params
         k0, k1 = jax.random.split(key)
-        st = self.init(k0, params, C.init(1)) if state is None else state
+        st = self.init(k0, params, C.init(self.scopes)) if state is None else state
         evs, posts, tasks, pres = [], [], [], []
         for k in jax.random.split(k1, steps):
             st, ev, (z, a_base, a, z_post) = self.step(st, k, params)
@@ -178,18 +182,26 @@ def loop_program(sim):
     return LoopProgram(sim.ws)
 
 
+@pytest.fixture(scope="session")
+def loop_program_per_workspace(sim):
+    """The same loop with one curriculum history per workspace (``per_workspace_history=True``): only its step is
+    compiled by the tests (their states come from ``loop_program``'s init, given a history of W scopes)."""
+    return LoopProgram(sim.ws, per_workspace_history=True)
+
+
 # ----------------------------------------------------------------------------- scheduling
 # The suite runs in 2 processes (pytest-xdist, --dist loadgroup, pyproject.toml). Every test gets an xdist_group
 # mark: its file's name, or for the files below one shared group, so that a group's tests run in one process and
 # share its session fixtures' programs and data: test_train_resume.py, test_train.py, test_wiring.py and
-# test_demos.py share the tiny run's chunk, init and evaluator (tiny_trainer), the expert recording (expert_recording) and the default
-# base policy's relabelling program; test_agent_loop.py and test_loop_switches.py share the loop's init and step
-# (loop_program). With --no-loadscope-reorder (by default xdist 3.9 hands out the groups by their
-# number of tests, most first, which sent the slowest group, with few tests, last to run alone at the end), groups
-# go out in the order below: two to each process at the start, then one at a time as they finish. So the slowest
-# go first and the quick ones fill in behind them.
+# test_demos.py share the tiny run's chunk, init and evaluator (tiny_trainer), the expert recording
+# (expert_recording) and the default base policy's relabelling program; test_sweep.py and test_study.py the tiny
+# run's 4-member chunk and init (tiny_sweep_trainer); test_agent_loop.py and test_loop_switches.py the loop's init
+# and step (loop_program, loop_program_per_workspace). With --no-loadscope-reorder (by default xdist 3.9 hands out
+# the groups by their number of tests, most first, which sent the slowest group, with few tests, last to run alone
+# at the end), groups go out in the order below: two to each process at the start, then one at a time as they
+# finish. So the slowest go first and the quick ones fill in behind them.
 _GROUPS = {"test_train_resume.py": "tiny_run", "test_train.py": "tiny_run", "test_demos.py": "tiny_run",
-           "test_wiring.py": "tiny_run",
+           "test_wiring.py": "tiny_run", "test_sweep.py": "sweep", "test_study.py": "sweep",
            "test_agent_loop.py": "loop", "test_loop_switches.py": "loop"}
 _HEAVY_FIRST = ("test_train_resume.py", "test_sharding.py", "test_train.py", "test_sweep.py", "test_study.py",
                 "test_wiring.py", "test_demos.py", "test_agent_loop.py", "test_loop_switches.py", "test_expert_eval.py",

@@ -164,10 +164,14 @@ def test_judge_noise_rates_on_judged_episodes(loop_program, sim):
 SOLVED = np.array([1, 1, 1, 1, 0, 0, 0, 0], bool)  # tasks 0-3 always solved, 4-7 never (full windows)
 
 
-def history(window=C.DEFAULT_WINDOW):
-    out = np.broadcast_to(SOLVED[None, :, None], (1, NUM_TASKS, window)).copy()
-    n = jnp.full((1, NUM_TASKS), window, jnp.int32)
-    return C.CurriculumState(jnp.asarray(out), n, jnp.zeros((1, NUM_TASKS), jnp.int32), n)
+def history(solved=SOLVED[None], window=C.DEFAULT_WINDOW):
+    """Full windows, one per row of ``solved`` [S, 8] (a scope): task t always solved where ``solved[s, t]``, else
+    never."""
+    solved = np.asarray(solved, bool)
+    S = len(solved)
+    out = np.broadcast_to(solved[:, :, None], (S, NUM_TASKS, window)).copy()
+    n = jnp.full((S, NUM_TASKS), window, jnp.int32)
+    return C.CurriculumState(jnp.asarray(out), n, jnp.zeros((S, NUM_TASKS), jnp.int32), n)
 
 
 def task_law(feasible, p, eps, use_curriculum, ff, fi):
@@ -241,3 +245,77 @@ def test_task_sampling_follows_the_switches(loop_program, feasibility_fn, name):
         q0 = (default * sel).sum(1)
         power |= rejects(int((hit & sel).any(1).sum()), q0.sum(), (q0 * (1 - q0)).sum())
     assert power or name == "eps 0.05", f"{name}: the counts do not tell this setting from the default"
+
+
+# ----------------------------------------------------------------------------- one history per workspace
+
+
+def test_per_workspace_history_keeps_each_workspaces_own_window(loop_program, loop_program_per_workspace):
+    """The loop with ``per_workspace_history``, every episode cut at its time limit for 40 steps (each step ends
+    and judges one episode per workspace), the judge's verdicts coin flips (false positives and negatives at 0.5)
+    so that they vary: each workspace's window of each task holds exactly its own verdicts of that task, in order,
+    none of the others'; so the windows differ."""
+    from findjax.tasks import TIME_LIMIT
+
+    W, K = loop_program.W, C.DEFAULT_WINDOW
+    lp = LoopParams(judge_fp=jnp.float32(0.5), judge_fn=jnp.float32(0.5))
+    st = loop_program.init(jax.random.PRNGKey(11), lp, C.init(1))._replace(curriculum=C.init(W))
+    limit = np.asarray(TIME_LIMIT)
+    evs = []
+    for i in range(40):
+        st = st._replace(ep_t=jnp.asarray(limit[np.clip(np.asarray(st.task), 0, 7)] - 1, jnp.int32))
+        st, ev, _ = loop_program_per_workspace.step(st, jax.random.PRNGKey(500 + i), lp)
+        evs.append(ev)
+    ev = jax.tree.map(lambda *a: np.stack(a), *jax.device_get(evs))
+    curr = jax.device_get(st.curriculum)
+    assert curr.outcomes.shape == (W, NUM_TASKS, K) and ev.ended.all()
+    judged = ev.task >= 0
+    assert judged.sum(0).min() >= 30
+    for w in range(W):
+        for t in range(NUM_TASKS):
+            mine = ev.reward[judged[:, w] & (ev.task[:, w] == t), w] > 0.5  # w's verdicts on task t, in time order
+            ring = np.zeros(K, bool)
+            for i, o in enumerate(mine):
+                ring[i % K] = o
+            assert curr.total[w, t] == len(mine) and curr.count[w, t] == min(len(mine), K), (w, t)
+            np.testing.assert_array_equal(curr.outcomes[w, t], ring, err_msg=f"workspace {w}, task {t}")
+    p = np.asarray(C.success_rate(st.curriculum))  # [W, 8]: what each workspace's next draws weigh
+    assert len({p[w].tobytes() for w in range(W)}) == W  # four histories, not one
+
+
+def test_per_workspace_history_samples_from_each_workspaces_own_window(loop_program, loop_program_per_workspace,
+                                                                       feasibility_fn):
+    """Workspaces 0-1 have solved tasks 0-3 and never 4-7, workspaces 2-3 the reverse (full windows). The task
+    each draws after an untasked episode (the step's draw on the scene after the arm went home) follows the
+    formula on its own window: each count within Z sd; and the counts reject the law of one shared history
+    (every workspace reading workspace 0's window)."""
+    W = loop_program.W
+    solved = np.stack([SOLVED, SOLVED, ~SOLVED, ~SOLVED])
+    curr = history(solved)
+    lp = LoopParams()  # eps 0.05, the curriculum on, no noise
+    tasks, feas = [], []
+    for i in range(32):
+        st = loop_program.init(jax.random.PRNGKey(2000 + i), lp, C.init(1))
+        st = st._replace(curriculum=curr, task=jnp.full((W,), -1, jnp.int32))
+        new, ev, _ = loop_program_per_workspace.step(st, jax.random.PRNGKey(3000 + i), lp)
+        assert np.asarray(ev.ended).all()
+        tasks.append(new.task), feas.append(feasibility_fn(new.z_pre))
+        np.testing.assert_array_equal(np.asarray(new.curriculum.total), np.asarray(curr.total))  # no attempt
+    tasks, feas = np.stack(jax.device_get(tasks)), np.stack(jax.device_get(feas))  # [32, W], [32, W, 8]
+    ws = np.broadcast_to(np.arange(W), tasks.shape).ravel()
+    tasks, feas = tasks.ravel(), feas.reshape(-1, NUM_TASKS)
+    eps = float(C.DEFAULT_EPS)
+    own = np.stack([task_law(f, solved[w].astype(float), eps, True, 0.0, 0.0) for f, w in zip(feas, ws)])
+    shared = np.stack([task_law(f, solved[0].astype(float), eps, True, 0.0, 0.0) for f in feas])
+    hit = np.stack([tasks == t for t in range(-1, NUM_TASKS)], -1)  # [n, 9]
+    mine_solved = np.concatenate([np.zeros((len(ws), 1), bool), solved[ws]], -1)
+    groups = {**{f"task {t}": np.eye(9, dtype=bool)[t + 1][None].repeat(len(ws), 0) for t in range(-1, NUM_TASKS)},
+              "solved in its own window": mine_solved,
+              "unsolved in its own window": np.concatenate([np.zeros((len(ws), 1), bool), ~solved[ws]], -1)}
+    power = False
+    for g, sel in groups.items():
+        q = (own * sel).sum(1)
+        within(int((hit & sel).any(1).sum()), q.sum(), (q * (1 - q)).sum(), g)
+        q0 = (shared * sel).sum(1)
+        power |= rejects(int((hit & sel).any(1).sum()), q0.sum(), (q0 * (1 - q0)).sum())
+    assert power, "the counts do not tell each workspace's own window from one shared window"

@@ -3,7 +3,8 @@
 Checks: (1) a 4-device learner update on a fixed global batch equals the 1-device update on that batch; (2) the
 4-device curriculum update of 8 workspaces' outcomes equals the 1-device update, exactly (and a 1-device mesh
 reduces to the plain update); (3) a sharded training chunk (8 workspaces, 4 devices, learner on after a few steps)
-is finite, keeps the learner identical on every device and no device holds the whole workspace batch; (4a) the
+is finite, keeps the learner identical on every device, no device holds the whole workspace batch, and its learner
+updates only on the steps ``train.update_every`` = 2 allows (one update call where every step would give two); (4a) the
 4-device run starts exactly where a 1-device sharded run of the same size starts (every workspace's scene, task and
 policy state, the learner, the curriculum); (4b, with FINDJAX_SHARDING_FULL=1 only) the 4-device chunk equals the
 1-device sharded chunk on every transition before the learner starts. (4b) costs a second MJX training program,
@@ -24,7 +25,8 @@ import pytest
 
 D, W, T = 4, 8, 8  # devices, workspaces, chunk steps
 FULL = os.environ.get("FINDJAX_SHARDING_FULL") == "1"  # also run the 1-device sharded chunk: check (4b)
-MIN_ONLINE = 48  # 2 rows per device and step from step 2: the learner starts at step 7 (12 rows per device)
+MIN_ONLINE = 48  # 2 rows per device and step from step 2: the replay holds enough from step 7 (12 rows per device)
+UPDATE_EVERY = 2  # learner updates on even steps only: with enough rows from step 7, the first (and only) is step 8
 CAP = 64
 
 
@@ -110,6 +112,7 @@ def _chunk_check(S, jax, jnp):
 
     space = ee_pose_space(pos_low=SimConfig().ee_low, pos_high=SimConfig().ee_high)
     cfg = TrainConfig(num_workspaces=W, chunk_steps=T, min_online=MIN_ONLINE, online_capacity=CAP,
+                      update_every=UPDATE_EVERY,
                       learner=LearnerConfig(action_space=space, hidden=(16, 16), num_q=2, batch_size=8, utd=2,
                                             actor_every=2, lang_dim=8))
     hp, lp = default_hparams(cfg.learner), LoopParams()
@@ -242,8 +245,10 @@ def test_curriculum_update_equals_one_device_exactly(result):
 def test_sharded_chunk_runs_finite_identical_learner_split_workspaces(result):
     r = result["chunk"]
     assert r["finite"] and r["learner_metrics_finite"]
-    assert r["updated_steps"] == [0] * 6 + [1, 1], r["updated_steps"]  # learner on from step 7 (min_online)
-    assert r["learner_steps"] == 2 * 2  # two update calls of utd 2
+    # the replay holds min_online rows from step 7 on (update_every = 1 updates on steps 7 and 8: two calls, 4
+    # critic updates); update_every = 2 skips the odd step 7: one call on step 8, utd = 2 critic updates
+    assert r["updated_steps"] == [0] * 7 + [1], r["updated_steps"]
+    assert r["learner_steps"] == 1 * 2
     assert r["learner_replicas_identical"] and r["curriculum_replicas_identical"]
     assert r["workspace_leaves"] > 10
     assert r["workspace_rows_per_device"] == [W // D], r  # no device holds the whole batch

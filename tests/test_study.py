@@ -70,23 +70,22 @@ def test_nanmean_ci95_over_the_seeds_that_have_a_value():
 
 # ----------------------------------------------------------------------------- a real study folder
 
-# two variants x two seeds in one program (4 members) of 2 workspaces each, 4 chunks of 100 steps: every workspace
-# ends its first episode by step 400 (the longest time limit). No independent evaluation: its program would add
-# compiling that Table 1 and the figures' reading do not need. The chunk and init are this file's own programs.
-STUDY = [o for o in TINY if not o.startswith(("run.chunks", "run.eval", "train.num_workspaces",
-                                              "train.chunk_steps"))] + [
-    "run.chunks=4", "run.seeds=2", "run.eval_rollouts=0", "run.eval_every=0", "train.num_workspaces=2",
-    "train.chunk_steps=100"]
+# two variants x two seeds in one program (4 members) of the tiny run's 4 workspaces each, 8 chunks of 50 steps:
+# every workspace ends its first episode by step 400 (the longest time limit). No independent evaluation: its
+# program would add compiling that Table 1 and the figures' reading do not need. The chunk and init are
+# test_sweep.py's (conftest.py's tiny_sweep_trainer, one process for both files).
+CHUNKS = 8
+STUDY = [o for o in TINY if not o.startswith(("run.chunks", "run.eval", "run.checkpoint"))] + [
+    f"run.chunks={CHUNKS}", "run.seeds=2", "run.eval_rollouts=0", "run.eval_every=0", "run.checkpoint_every=0"]
 VARIANTS = {"full": {}, "no_gate": {"hparams": {"gate_on": 0}}}
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory):
+def study(tiny_sweep_trainer, tmp_path_factory):
     from findjax.train import run
 
     out = tmp_path_factory.mktemp("study") / "run"
-    tr = run.Trainer(run.resolve_run("cpu", STUDY), 4)
-    run.run("cpu", STUDY, out=str(out), variants=VARIANTS, quiet=True, trainer=tr)
+    run.run("cpu", STUDY, out=str(out), variants=VARIANTS, quiet=True, trainer=tiny_sweep_trainer)
     return out
 
 
@@ -105,7 +104,7 @@ def test_stats_per_variant_pool_the_seeds_and_per_seed_match_the_run(study):
     from findjax.analysis import table1 as S
 
     last = _last(study)
-    assert all(r["episodes"] >= 2 for r in last.values())  # a first episode in every workspace (see STUDY)
+    assert all(r["episodes"] >= 4 for r in last.values())  # a first episode in every workspace (see STUDY)
     rows = S.study_stats(str(study))
     assert [(r["variant"], r["seeds"], r["members"]) for r in rows] == [("full", [0, 1], [0, 1]),
                                                                         ("no_gate", [0, 1], [2, 3])]
@@ -168,7 +167,7 @@ def test_learning_curves_are_the_seeds_mean_and_interval(study):
         c = curves[v]
         assert c["seeds"] == 2 and c["seed_index"] == [0, 1] and c["members"] == list(members)
         assert c["eval_mean"] is None  # this run has no independent evaluation
-        for chunk in range(4):
+        for chunk in range(CHUNKS):
             ys = [r.get("rolling_success") for r in recs if r["chunk"] == chunk and r["member"] in members]
             ys = [y for y in ys if y is not None]
             if not ys:

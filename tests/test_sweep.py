@@ -1,9 +1,11 @@
 """Runs of several members (``findjax sweep``, ``run.seeds > 1``): the vmapped branch of train/run.py on the tiny
-run's shapes (tests/tiny_run.py, 2 members in one program), each member against the same configuration run alone
-on the 1-member program (its own process: the 1-member chunk's XLA compile comes from the persistent cache, so
-only its tracing is paid twice, and the two test processes share the work). Variant parse errors: test_train.py."""
+run's shapes (tests/tiny_run.py: one sweep of 2 variants x 2 seeds, 4 members in one program, the program
+test_study.py's study runs on), each variant's seed 0 against the same configuration run alone on the 1-member
+program (its own process: the 1-member chunk's XLA compile comes from the persistent cache, so only its tracing is
+paid twice, and the two test processes share the work). Variant parse errors: test_train.py."""
 import json
 
+import numpy as np
 import pytest
 
 from tiny_run import TINY, records
@@ -23,12 +25,18 @@ CLOSE_REL = 0.25
 LEARNER = ("learner/critic_loss", "learner/q_mean")
 
 
+SEEDS = 2
+VARIANT = ("a", "a", "b", "b")  # the members' variants and seeds: variant-major
+SEED = (0, 1, 0, 1)
+
+
 @pytest.fixture(scope="module")
 def sweep(tiny_sweep_trainer, tmp_path_factory):
     from findjax.train import run
 
     out = tmp_path_factory.mktemp("sweep") / "ab"
-    run.run("cpu", BASE, out=str(out), quiet=True, trainer=tiny_sweep_trainer, variants={"a": {}, "b": B})
+    run.run("cpu", BASE + [f"run.seeds={SEEDS}"], out=str(out), quiet=True, trainer=tiny_sweep_trainer,
+            variants={"a": {}, "b": B})
     return out
 
 
@@ -64,41 +72,50 @@ def same(got, want, what, close=CLOSE):
 
 def test_sweep_members_match_their_configuration_run_alone(sweep, alone):
     recs = records(sweep / "metrics.jsonl")
-    same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "variant a")
+    same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "variant a, seed 0")
     # with the residual scaled to 0 the executed action is the base's renormalised (its quaternion): the share of
     # workspaces whose action differs from the base in any bit (gate_open) is decided by rounding
-    same(member(recs, 1), records(alone / "b" / "metrics.jsonl"), "variant b",
+    same(member(recs, 2), records(alone / "b" / "metrics.jsonl"), "variant b, seed 0",
          close=[k for k in CLOSE if k != "gate_open"])
 
 
 def test_each_variant_reaches_its_own_members_only(sweep):
     cfg = json.loads((sweep / "config.json").read_text())
-    assert [(m["member"], m["variant"], m["seed_index"]) for m in cfg["members"]] == [(0, "a", 0), (1, "b", 0)]
-    assert [h["residual_scale"] for h in cfg["hparams"]] == [pytest.approx(cfg["hparams"][0]["residual_scale"]), 0.0]
-    assert cfg["hparams"][0]["residual_scale"] > 0
-    assert [p["feas_fi"] for p in cfg["loop_params"]] == [0.0, 1.0]
+    assert [(m["member"], m["variant"], m["seed_index"]) for m in cfg["members"]] == list(zip(range(4), VARIANT, SEED))
+    scale = cfg["hparams"][0]["residual_scale"]
+    assert scale > 0 and [h["residual_scale"] for h in cfg["hparams"]] == [pytest.approx(scale)] * 2 + [0.0] * 2
+    assert [p["feas_fi"] for p in cfg["loop_params"]] == [0.0, 0.0, 1.0, 1.0]
     recs = records(sweep / "metrics.jsonl")
-    assert all(r["variant"] == ("a", "b")[r["member"]] and r["seed_index"] == 0 for r in recs)
-    a, b = member(recs, 0), member(recs, 1)
-    assert all(r["residual_norm"] > 1e-3 for r in a) and all(r["residual_norm"] < 1e-5 for r in b)
-    # b's feasibility noise: every one of its 4 x 100 steps an untasked episode, nothing in its replay; a's: none
-    assert sum(r["untasked_episodes_this_chunk"] for r in b) == 400 and b[-1]["online_replay"] == 0
-    assert sum(r["untasked_episodes_this_chunk"] for r in a) == 0 and a[-1]["online_replay"] > 0
+    assert len(recs) == 4 * 2
+    assert all(r["variant"] == VARIANT[r["member"]] and r["seed_index"] == SEED[r["member"]] for r in recs)
+    for m in range(4):
+        mine = member(recs, m)
+        if VARIANT[m] == "a":
+            assert all(r["residual_norm"] > 1e-3 for r in mine)
+            # no feasibility noise: no untasked episode, a replay filling up
+            assert sum(r["untasked_episodes_this_chunk"] for r in mine) == 0 and mine[-1]["online_replay"] > 0
+        else:
+            assert all(r["residual_norm"] < 1e-5 for r in mine)
+            # b's feasibility noise: every one of its 4 x 100 steps an untasked episode, nothing in its replay
+            assert sum(r["untasked_episodes_this_chunk"] for r in mine) == 400 and mine[-1]["online_replay"] == 0
     from findjax.io import runs
 
-    ep = runs.load_episodes(sweep)
-    assert (ep["task"][ep["member"] == 1] == -1).all() and (ep["task"][ep["member"] == 0] >= 0).all()
+    ep = runs.load_episodes(sweep)  # each member's episode records: as many as its metrics count, b's untasked
+    for m in range(4):
+        mine = ep["task"][ep["member"] == m]
+        assert len(mine) == sum(r["episodes_this_chunk"] + r["untasked_episodes_this_chunk"] for r in member(recs, m))
+        assert (mine == -1).all() if VARIANT[m] == "b" else (mine >= 0).all()
 
 
-def test_seeds_of_one_variant_differ_and_seed_0_is_the_run_alone(tiny_sweep_trainer, alone, tmp_path):
+def test_seeds_of_one_variant_differ(sweep):
+    """Variant a's seeds 0 and 1 (members 0 and 1: the same configuration, other keys) sample other tasks or learn
+    otherwise; seed 0 is the run alone (above). Without variants, the seeds are members of the variant "default"."""
     from findjax.train import run
 
-    out = tmp_path / "seeds"
-    run.run("cpu", BASE + ["run.seeds=2"], out=str(out), quiet=True, trainer=tiny_sweep_trainer)
-    cfg = json.loads((out / "config.json").read_text())
-    assert [(m["variant"], m["seed_index"]) for m in cfg["members"]] == [("default", 0), ("default", 1)]
-    recs = records(out / "metrics.jsonl")
-    same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "seed 0")
+    recs = records(sweep / "metrics.jsonl")
     s0, s1 = member(recs, 0), member(recs, 1)
     tasks = lambda r: [r[f"tasks_sampled/{t}"] for t in range(8)]
     assert any(tasks(x) != tasks(y) or x["learner/critic_loss"] != y["learner/critic_loss"] for x, y in zip(s0, s1))
+    rows, hp, lp = run.members_of(run.resolve_run("cpu", BASE + ["run.seeds=2"]), None)
+    assert [(m["member"], m["variant"], m["seed_index"]) for m in rows] == [(0, "default", 0), (1, "default", 1)]
+    assert np.asarray(hp.residual_scale).shape == (2,)

@@ -47,7 +47,7 @@ def subprocess_env():
     return env
 
 
-SWEEP_MEMBERS = 2  # the tiny sweep: 2 variants x 1 seed, or 1 variant x 2 seeds, on one compiled program
+SWEEP_MEMBERS = 4  # the tiny sweeps of test_sweep.py and test_study.py: 2 variants x 2 seeds, one compiled program
 
 
 def make_sweep_trainer():
