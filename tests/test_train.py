@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from findjax.tasks import TIME_LIMIT
 from findjax.train.config import ConfigError, parse_overrides, resolve
 from tiny_run import TINY, records, without_clock
 
@@ -245,20 +246,26 @@ def test_eval_stats_plots_and_notebook_on_the_tiny_run(reference, trainer, tmp_p
     assert ev["checkpoint_chunk"] == 3 and len(ev["members"]) == 1
     assert 0.0 <= ev["members"][0]["mean_success"] <= 1.0
     # traced values overridden at evaluation: with residual_scale 0 every checkpoint is the base policy, so two
-    # checkpoints give the same result on the same keys; shapes and unknown fields are refused by name
+    # checkpoints give the same result on the same keys. These two run at full length (the trainer's evaluator
+    # program to the longest time limit instead of tiny_run.EVAL_HORIZON), where the base succeeds: the same
+    # successes, not two zeros. Shapes and unknown fields are refused by name
     seen = []
     evaluate = trainer.evaluate
-    trainer.evaluate = lambda k, p, hp: seen.append(np.asarray(hp.residual_scale)) or evaluate(k, p, hp)
+    trainer.evaluate = lambda k, p, hp: seen.append(np.asarray(hp.residual_scale)) or evaluate(
+        k, p, hp, horizon=max(TIME_LIMIT))
     try:
         base3 = run.evaluate_checkpoint(str(out), trainer=trainer, seed=0, overrides=["hparams.residual_scale=0"])
+        base2 = run.evaluate_checkpoint(str(out), step=2, trainer=trainer, seed=0,
+                                        overrides={"hparams": {"residual_scale": 0.0}})
     finally:
         trainer.evaluate = evaluate
-    assert len(seen) == 1 and np.all(seen[0] == 0.0)  # the override reached the evaluator's hparams
-    base2 = run.evaluate_checkpoint(str(out), step=2, trainer=trainer, seed=0,
-                                    overrides={"hparams": {"residual_scale": 0.0}})
+    assert len(seen) == 2 and all(np.all(x == 0.0) for x in seen)  # the override reached the evaluator's hparams
     assert base3["checkpoint_chunk"] == 3 and base2["checkpoint_chunk"] == 2
     assert base3["overrides"] == {"hparams": {"residual_scale": 0}}
     assert base3["members"][0]["success"] == base2["members"][0]["success"]
+    assert sum(base3["members"][0]["success"].values()) >= 1, base3["members"][0]["success"]
+    with pytest.raises(ValueError, match="horizon 401"):
+        trainer.evaluate(None, None, None, horizon=max(TIME_LIMIT) + 1)
     with pytest.raises(ConfigError, match="train"):
         run.evaluate_checkpoint(str(out), trainer=trainer, overrides=["train.num_workspaces=4"])
     with pytest.raises(ConfigError, match="gate_onn"):

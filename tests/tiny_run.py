@@ -17,8 +17,9 @@ NO_EVAL = TINY + ["run.eval_rollouts=0", "run.eval_every=0"]
 # These tests check a run's plumbing (schedules, files, resume, budgets), not the policy: their evaluations stop
 # every episode after EVAL_HORIZON steps, an eighth of the longest time limit (on 2 cores a full-length evaluation
 # of 8 episodes took 27 s, most of a tiny run). Full-length episodes of the scripted expert are checked on
-# conftest.py's recording (test_demos.py); the evaluator at full length differs from this one only in its scan
-# length (experiments/calibrate_base.py runs it).
+# conftest.py's recording (test_demos.py). The evaluator's step count is traced (run.Trainer's eval_horizon), so
+# the same compiled program also runs to full length (``trainer.evaluate(..., horizon=max(TIME_LIMIT))``:
+# test_train.py's residual-off checkpoints).
 EVAL_HORIZON = 50
 
 

@@ -57,11 +57,13 @@ def make_rollout(ws: Workspace, policy_reset: Callable, policy_act: Callable, n:
     """``rollout(key, layouts [n, 22], task [n], *action_args) -> EvalResult`` (fields [n]): one episode of
     ``task[i]`` from object layout ``layouts[i]`` (``sample_layout``'s qpos[9:], e.g. a scene the loop left, read
     back from its z with ``layout_from_z``), the arm at home, judged by the exact oracle. ``action_fn`` as in
-    ``make_evaluator``."""
+    ``make_evaluator``. The program runs ``horizon`` steps (default: the longest time limit); ``rollout.run``'s
+    ``steps`` (a traced int) stops it after that many instead, the same steps on the same keys, so one compiled
+    program serves several episode cuts."""
     T = max(TIME_LIMIT) if horizon is None else horizon
     all_limits = jnp.asarray(TIME_LIMIT, jnp.int32)
 
-    def run(k_p, k_run, layouts, task, *action_args):
+    def run(k_p, k_run, layouts, task, *action_args, steps=None):
         task = jnp.asarray(task, jnp.int32)
         if layouts.shape[0] != n or task.shape != (n,):
             raise ValueError(f"rollout: layouts [{n}, 22] and task [{n}] expected, got {layouts.shape} and "
@@ -88,7 +90,13 @@ def make_rollout(ws: Workspace, policy_reset: Callable, policy_act: Callable, n:
             return (sim, pol2, ended, length, a), None
 
         init = (sim, pol, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32), sim.last_action)
-        (sim, pol, ended, length, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, T))
+        keys = jax.random.split(k_run, T)
+        if steps is None:
+            (sim, pol, ended, length, _), _ = jax.lax.scan(body, init, keys)
+        else:  # the first ``steps`` of the same scan (split(k, T)[i] does not depend on T)
+            stop = jnp.clip(jnp.asarray(steps, jnp.int32), 0, T)
+            _, (sim, pol, ended, length, _) = jax.lax.while_loop(
+                lambda c: c[0] < stop, lambda c: (c[0] + 1, body(c[1], keys[c[0]])[0]), (jnp.int32(0), init))
         z1 = jax.vmap(ws.scene_state)(sim)
         feas = jnp.take_along_axis(F.feasibility(z0), jnp.clip(task, 0, 7)[:, None], 1)[:, 0] & (task >= 0)
         return EvalResult(J.judge(z0, z1, task), feas, length)
@@ -111,15 +119,16 @@ def layout_from_z(z) -> jax.Array:
 
 def make_evaluator(ws: Workspace, policy_reset: Callable, policy_act: Callable, episodes: int,
                    action_fn: Callable | None = None, horizon: int | None = None):
-    """``evaluate(key, *action_args) -> EvalResult``. ``action_fn(base [N,8], z [N,Z], task [N], key, *action_args)``
-    replaces the executed actions (the residual policy, deterministic at evaluation)."""
+    """``evaluate(key, *action_args, steps=None) -> EvalResult``. ``action_fn(base [N,8], z [N,Z], task [N], key,
+    *action_args)`` replaces the executed actions (the residual policy, deterministic at evaluation). ``horizon``
+    and ``steps``: as in ``make_rollout``."""
     N = 8 * episodes
     task = jnp.repeat(jnp.arange(8, dtype=jnp.int32), episodes)
     rollout = make_rollout(ws, policy_reset, policy_act, N, action_fn, horizon)
 
-    def evaluate(key, *action_args):
+    def evaluate(key, *action_args, steps=None):
         k_l, k_p, k_run = jax.random.split(key, 3)
-        res = rollout.run(k_p, k_run, sample_task_layouts(k_l, episodes), task, *action_args)
+        res = rollout.run(k_p, k_run, sample_task_layouts(k_l, episodes), task, *action_args, steps=steps)
         return EvalResult(*(x.reshape(8, episodes) for x in res))
 
     return evaluate

@@ -35,7 +35,7 @@ from findjax.rl import encoders as E
 from findjax.rl.config import Hparams
 from findjax.rl.redq import make_learner
 from findjax.sim.workspace import Workspace
-from findjax.tasks import NAMES
+from findjax.tasks import NAMES, TIME_LIMIT
 from findjax.train.config import ConfigError, Resolved, merge, parse_overrides, resolve, to_jsonable
 from findjax.train.fused import check_replay_fits, curriculum_window, make_train, schedule
 
@@ -103,7 +103,10 @@ class Trainer:
     def __init__(self, res: Resolved, num_members: int, eval_horizon: int | None = None):
         """``eval_horizon`` cuts every independent-evaluation episode at that many steps instead of its task's time
         limit (``findjax.tasks.TIME_LIMIT``, up to 400): for tests of the run's plumbing, where an evaluation
-        of full length is most of a tiny run's time. Results of such a trainer are not the policy's success."""
+        of full length is most of a tiny run's time. Results of such a trainer are not the policy's success.
+        Its evaluator is compiled for the longest time limit with the step count traced, so
+        ``evaluate(keys, params, hp, horizon=H)`` runs the same program to another cut (``max(TIME_LIMIT)``: full
+        length); without ``eval_horizon`` the evaluation always runs to the time limits."""
         cfg = res.train
         self.cfg, self.run_cfg, self.S, self.eval_horizon = cfg, res.run, num_members, eval_horizon
         self.footprint = check_replay_fits(cfg, num_members)  # before anything is allocated or compiled
@@ -122,9 +125,24 @@ class Trainer:
 
         self.evaluate = None  # run.eval_rollouts = 0: no independent evaluation (nothing traced or compiled)
         if res.run.eval_rollouts > 0:
-            evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn,
-                                      horizon=eval_horizon)
-            self.evaluate = jax.jit(over(evaluate))
+            evaluate = make_evaluator(ws, base_reset, base_act, res.run.eval_rollouts, action_fn=action_fn)
+            if eval_horizon is None:
+                full = jax.jit(over(evaluate))
+
+                def run_eval(keys, params, hp, horizon=None):
+                    if horizon is not None:
+                        raise ValueError("trainer: built without eval_horizon, its evaluation runs to the time "
+                                         "limits; horizon cannot be set")
+                    return full(keys, params, hp)
+            else:
+                cut = jax.jit(over(lambda k, params, hp, steps: evaluate(k, params, hp, steps=steps)))
+
+                def run_eval(keys, params, hp, horizon=None):
+                    h = int(eval_horizon if horizon is None else horizon)
+                    if not 1 <= h <= max(TIME_LIMIT):
+                        raise ValueError(f"trainer: evaluation horizon {h} outside 1..{max(TIME_LIMIT)} steps")
+                    return cut(keys, params, hp, jnp.full((num_members,), h, jnp.int32))
+            self.evaluate = run_eval
         window = curriculum_window(cfg)
         self.curriculum_from = jax.jit(jax.vmap(
             lambda s, f: C.init_from_outcomes(s, f, num_scopes=cfg.num_workspaces if cfg.per_workspace_history
