@@ -2,7 +2,10 @@
 run's shapes (tests/tiny_run.py: one sweep of 2 variants x 2 seeds, 4 members in one program, the program
 test_study.py's study runs on), each variant's seed 0 against the same configuration run alone on the 1-member
 program (its own process: the 1-member chunk's XLA compile comes from the persistent cache, so only its tracing is
-paid twice, and the two test processes share the work). Variant parse errors: test_train.py."""
+paid twice, and the two test processes share the work). The runs alone go first: a program's lowering, and so
+its cache key, depends on the programs its process lowered before (the 4-member chunk renumbers the 1-member's
+private functions), and a fresh process's 1-member chunk is the one the tiny run's process has compiled.
+Variant parse errors: test_train.py."""
 import json
 
 import numpy as np
@@ -70,7 +73,7 @@ def same(got, want, what, close=CLOSE):
                 assert g.get(k) == pytest.approx(w.get(k), rel=CLOSE_REL), (what, k)
 
 
-def test_sweep_members_match_their_configuration_run_alone(sweep, alone):
+def test_sweep_members_match_their_configuration_run_alone(alone, sweep):  # alone first: see the docstring
     recs = records(sweep / "metrics.jsonl")
     same(member(recs, 0), records(alone / "a" / "metrics.jsonl"), "variant a, seed 0")
     # with the residual scaled to 0 the executed action is the base's renormalised (its quaternion): the share of

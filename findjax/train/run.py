@@ -135,7 +135,10 @@ class Trainer:
                                          "limits; horizon cannot be set")
                     return full(keys, params, hp)
             else:
-                cut = jax.jit(over(lambda k, params, hp, steps: evaluate(k, params, hp, steps=steps)))
+                def evaluate_cut(key, params, hp, steps):
+                    return evaluate(key, params, hp, steps=steps)
+
+                cut = jax.jit(over(evaluate_cut))
 
                 def run_eval(keys, params, hp, horizon=None):
                     h = int(eval_horizon if horizon is None else horizon)
