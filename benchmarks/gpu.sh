@@ -7,6 +7,7 @@
 #   bash benchmarks/gpu.sh sim playground learner   # sections: sim simvar playground learner calibrate
 #                                                   #   reset_free train sweep study sac (any order, any subset)
 #                                                   #   profile simtune triton simbest simwarp playground_warp
+#                                                   #   train_scale
 #
 # Every section writes its JSON under $OUT and its log to $OUT/<section>.log; a section that fails or runs past
 # its time limit is reported and the next one runs.
@@ -68,6 +69,9 @@ for sec in "$@"; do
       run ${PG_LIMIT:-150} playground python3 .anchors/bench_playground.py ${PG_SIZES:-4096,16384} 50 ;;
     learner)
       run ${LEARNER_LIMIT:-300} learner python3 benchmarks/bench_learner.py --out "$OUT" ${LEARNER_ARGS:-} ;;
+    train_scale)  # training with learning on beside the bare workspace at 256 / 1k / 4k / 16k (the scale preset)
+      run ${TS_LIMIT:-540} train_scale python3 benchmarks/bench_train.py --sizes ${TS_SIZES:-256,1024,4096,16384} \
+        --out "$OUT/bench_train.json" ${TS_ARGS:-} ;;
     calibrate)   # expert and base policy success on fresh layouts
       run ${CAL_LIMIT:-280} calibrate python3 experiments/calibrate_base.py --episodes ${EPISODES:-1024} \
           --expert-episodes ${EXPERT_EPISODES:-1024} \
