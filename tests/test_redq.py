@@ -343,20 +343,31 @@ def test_presampled_batches_path(fx):
         fx.learner.update(state, jax.tree.map(lambda x: x[:3], batches), jax.random.PRNGKey(1), hp)
 
 
+def _same_update(fx, change: dict, rows_per_update: int, seed: int, rtol: float, atol: float):
+    """One update (10 critic + 2 actor steps) of the fixture's learner and of one built with ``change`` applied to
+    its config, on the same rows and keys: every leaf of the new state and the metrics agree to the tolerance, and
+    the update moved the critic (else the comparison would be empty)."""
+    hp = config.default_hparams(CFG)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    batches = jax.tree.map(lambda x: x.reshape((10, rows_per_update) + x.shape[1:]),
+                           _toy_transitions(10 * rows_per_update, jax.random.PRNGKey(seed), done=0.0))
+    ref, m1 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(seed), hp)
+    other = redq.make_learner(dataclasses.replace(CFG, **change))
+    new, m2 = jax.jit(other.update)(state, batches, jax.random.PRNGKey(seed), hp)
+    assert int(new.step) == 10 and int(new.actor_step) == 2
+    moved = [float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(state.params.critic),
+                                                              jax.tree.leaves(ref.params.critic))]
+    assert max(moved) > 1e-4, "the update did not move the critic: the comparison would be empty"
+    for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(new)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+    for k in ("critic_loss", "q_mean", "target_mean"):
+        np.testing.assert_allclose(float(m1[k]), float(m2[k]), rtol=1e-5)
+
+
 def test_scan_unroll_changes_the_program_not_the_updates(fx):
     """LearnerConfig.scan_unroll (critic steps per scan iteration) gives the same update as the rolled scan, up to
     float rounding; 0 is refused."""
-    hp = config.default_hparams(CFG)
-    state = fx.init(jax.random.PRNGKey(0), hp)
-    batches = jax.tree.map(lambda x: x.reshape((10, 32) + x.shape[1:]),
-                           _toy_transitions(320, jax.random.PRNGKey(13), done=0.0))
-    rolled, m1 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(2), hp)
-    unrolled_learner = redq.make_learner(dataclasses.replace(CFG, scan_unroll=3))
-    unrolled, m2 = jax.jit(unrolled_learner.update)(state, batches, jax.random.PRNGKey(2), hp)
-    assert int(unrolled.step) == 10 and int(unrolled.actor_step) == 2
-    for x, y in zip(jax.tree.leaves(rolled), jax.tree.leaves(unrolled)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(float(m1["critic_loss"]), float(m2["critic_loss"]), rtol=1e-5)
+    _same_update(fx, {"scan_unroll": 3}, 32, 13, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="scan_unroll"):
         config.LearnerConfig(scan_unroll=0)
 
@@ -365,21 +376,7 @@ def test_microbatched_critic_gradient_is_the_same_update(fx):
     """LearnerConfig.critic_microbatches = 8 (the large-batch path: each critic gradient summed over 8 slices of
     the batch in a scan) gives the same full update (10 critic + 2 actor steps, targets, optimiser states) as the
     one-shot gradient on the same rows, up to float rounding; a batch that does not split evenly is refused."""
-    hp = config.default_hparams(CFG)
-    state = fx.init(jax.random.PRNGKey(0), hp)
-    batches = jax.tree.map(lambda x: x.reshape((10, 64) + x.shape[1:]),
-                           _toy_transitions(640, jax.random.PRNGKey(14), done=0.0))
-    one_shot, m1 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(3), hp)
-    micro = redq.make_learner(dataclasses.replace(CFG, critic_microbatches=8))
-    sliced, m2 = jax.jit(micro.update)(state, batches, jax.random.PRNGKey(3), hp)
-    assert int(sliced.step) == 10 and int(sliced.actor_step) == 2
-    moved = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(state.params.critic),
-                                                              jax.tree.leaves(one_shot.params.critic))]
-    assert max(moved) > 1e-4, "the update did not move the critic: the comparison would be empty"
-    for x, y in zip(jax.tree.leaves(one_shot), jax.tree.leaves(sliced)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-5, atol=2e-6)
-    for k in ("critic_loss", "q_mean", "target_mean"):
-        np.testing.assert_allclose(float(m1[k]), float(m2[k]), rtol=1e-5)
+    _same_update(fx, {"critic_microbatches": 8}, 64, 14, rtol=2e-5, atol=2e-6)
     with pytest.raises(ValueError, match="critic_microbatches"):
         dataclasses.replace(CFG, critic_microbatches=3)
 
