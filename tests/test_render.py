@@ -165,3 +165,23 @@ def test_headless_default_when_mujoco_was_imported_first(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     gl, shape, red = r.stdout.split(" ", 1)[0], r.stdout.split("(")[1].split(")")[0], int(r.stdout.split()[-1])
     assert gl == "egl" and shape == "1, 32, 32, 3" and red > 100
+
+
+def test_no_gl_library_leaves_mujoco_importable():
+    """MUJOCO_GL unset on a host with neither libEGL nor libOSMesa (GPU images often ship without them): importing
+    findjax.sim.render names no backend, so ``import mujoco`` still works, and gl_backend() says what to install."""
+    code = (
+        "import ctypes.util\n"
+        "ctypes.util.find_library = lambda name: None\n"
+        "from findjax.sim import render as R\n"
+        "import mujoco, os\n"
+        "name, msg = R.gl_backend()\n"
+        "print(repr(os.environ.get('MUJOCO_GL')), name, msg)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.startswith("None None no OpenGL backend: MUJOCO_GL is unset"), r.stdout
+    assert "libegl1" in r.stdout and "libosmesa6" in r.stdout

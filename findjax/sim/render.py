@@ -11,9 +11,11 @@ drawn: ``[B, nq]`` -> one frame, ``[T, B, nq]`` -> T frames. Only positions are 
 a picture); each frame runs ``mj_forward`` on a host ``MjData``.
 
 Headless OpenGL: MuJoCo picks its GL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported. If the user
-has not set ``MUJOCO_GL``, this module sets it to ``egl`` (Mesa's software EGL works on machines without a GPU;
-NVIDIA's EGL on GPU machines), and if ``mujoco`` was already imported without a backend choice, it points
-MuJoCo's renderer at the EGL context class before the first context is created. A user's own ``MUJOCO_GL``
+has not set ``MUJOCO_GL``, this module sets it to ``egl`` where libEGL is installed (Mesa's software EGL works on
+machines without a GPU; NVIDIA's EGL on GPU machines), else to ``osmesa`` where libOSMesa is, else leaves it unset
+(``import mujoco`` then still works, and ``gl_backend()`` says why nothing renders); and if ``mujoco`` was already
+imported without a backend choice, it points MuJoCo's renderer at the EGL context class before the first context
+is created. A user's own ``MUJOCO_GL``
 (``egl``, ``osmesa``, ``glfw``) is always kept. ``gl_backend()`` says whether a context can be made.
 Debian/Ubuntu packages for EGL without a GPU: ``libegl1 libegl-mesa0 libgl1-mesa-dri`` (or ``libosmesa6`` with
 ``MUJOCO_GL=osmesa``).
@@ -23,8 +25,22 @@ from __future__ import annotations
 import os
 
 _USER_GL = os.environ.get("MUJOCO_GL", "").strip()
-if not _USER_GL:
-    os.environ["MUJOCO_GL"] = "egl"  # takes effect if mujoco is imported after this module
+
+
+def _headless_default() -> str | None:
+    """``egl`` where libEGL is installed, else ``osmesa`` where libOSMesa is, else None. MuJoCo imports the chosen
+    backend's library when ``mujoco`` is imported, so naming one that is absent would break ``import mujoco``."""
+    import ctypes.util
+
+    for name, lib in (("egl", "EGL"), ("osmesa", "OSMesa")):
+        if ctypes.util.find_library(lib):
+            return name
+    return None
+
+
+_DEFAULT_GL = None if _USER_GL else _headless_default()
+if _DEFAULT_GL:
+    os.environ["MUJOCO_GL"] = _DEFAULT_GL  # takes effect if mujoco is imported after this module
 
 import pathlib  # noqa: E402
 from typing import Sequence  # noqa: E402
@@ -40,7 +56,7 @@ _backend: dict = {}
 
 def _install_default_backend() -> None:
     """Point MuJoCo's renderer at EGL when mujoco was imported before MUJOCO_GL had a value."""
-    if _USER_GL:
+    if _USER_GL or _DEFAULT_GL != "egl":
         return
     try:
         from mujoco.rendering.classic import gl_context
@@ -57,7 +73,13 @@ def gl_backend() -> tuple[str | None, str]:
     Probes once per process by creating a tiny offscreen context."""
     if "result" in _backend:
         return _backend["result"]
-    name = os.environ.get("MUJOCO_GL", "egl").strip().lower() or "egl"
+    name = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if not name:
+        result = (None, "no OpenGL backend: MUJOCO_GL is unset and neither libEGL nor libOSMesa is installed. "
+                        "Headless Linux: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri (MUJOCO_GL=egl) "
+                        "or libosmesa6 (MUJOCO_GL=osmesa).")
+        _backend["result"] = result
+        return result
     try:
         _install_default_backend()
         from mujoco.rendering.classic import gl_context
