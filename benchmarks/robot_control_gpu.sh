@@ -6,9 +6,9 @@
 #   ../shared/device/wheels.sh websockets openai httpx2 httpcore2 truststore pydantic pydantic-core jiter sniffio \
 #       annotated-types typing-inspection
 #
-# (17 wheels, 27 MB: MuJoCo + MJX and their small needs, the websocket client/server, the openai SDK and what it
-# needs beyond the machine's own packages; a git worktree, whose .git is a file, needs the same `pip download`
-# by hand into .whl/.)
+# (24 wheels, 40 MB: MuJoCo + MJX, brax and playground with their small needs, the websocket client/server, the
+# openai SDK and what it needs beyond the machine's own packages; a git worktree, whose .git is a file, needs the
+# same `pip download` by hand into .whl/.)
 #
 # then, on the device:  bash benchmarks/robot_control_gpu.sh   ->  $OUT/robot_control_gpu.json (+ .log, card.txt)
 # EPISODES (default 4) episodes of MAX_STEPS (default 100) control steps per setting; SETTINGS (off,thread,process).
