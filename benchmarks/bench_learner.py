@@ -46,6 +46,9 @@ def parse():
                     help="comma list of batch sizes: one seed, unroll 1, both sides, samples/s per batch")
     ap.add_argument("--min-time", type=float, default=1.0,
                     help="--batches: seconds each of the 5 timed runs should last (sets the calls per run)")
+    ap.add_argument("--critic-dtypes", default="float32",
+                    help="--batches: comma list of the critic's compute dtypes timed on both sides (float32, "
+                         "bfloat16): findjax's LearnerConfig.critic_dtype, flax's nn.Dense / nn.LayerNorm dtype")
     ap.add_argument("--unrolls", default=None,
                     help="comma list of UTD-scan unrolls timed on both sides (default 1,4,UTD; --quick: 1,2)")
     return ap.parse_args()
@@ -78,10 +81,10 @@ def random_batch(key):
 UNROLLS = [int(u) for u in (ARGS.unrolls or ("1,2" if ARGS.quick else f"1,4,{UTD}")).split(",")]
 
 
-def learner_config(unroll):
+def learner_config(unroll, critic_dtype="float32"):
     return rl_config.LearnerConfig(action_space=SPACE, encoder="identity", obs_dim=OBS, proprio_dim=0, lang_dim=0,
                                    hidden=(H, H), critic_layer_norm=True, num_q=N, num_min_q=M, batch_size=B,
-                                   utd=UTD, actor_every=UTD, scan_unroll=unroll)
+                                   utd=UTD, actor_every=UTD, scan_unroll=unroll, critic_dtype=critic_dtype)
 
 
 CFG = learner_config(1)
@@ -95,25 +98,27 @@ def ours_batch_fn(key):
     return replay.Transition(obs, z, jnp.zeros((B,), jnp.int32), base, act, rew, done, nobs, z, nbase)
 
 
-def ours_update_fn(unroll):
-    learner = redq.make_learner(learner_config(unroll))
+def ours_update_fn(unroll, critic_dtype="float32"):
+    learner = redq.make_learner(learner_config(unroll, critic_dtype))
     return learner, lambda state, key, hp: learner.update(state, ours_batch_fn, key, hp)
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # flax + optax, RLPD style
 # ----------------------------------------------------------------------------------------------------------------
-def build_flax(unroll=1):
+def build_flax(unroll=1, critic_dtype="float32"):
     import flax.linen as nn
     import optax
+
+    cdt = jnp.dtype(critic_dtype)
 
     class Critic(nn.Module):
         @nn.compact
         def __call__(self, x, a):
             h = jnp.concatenate([x, a], -1)
             for _ in range(2):
-                h = nn.relu(nn.LayerNorm()(nn.Dense(H)(h)))
-            return nn.Dense(1)(h)[..., 0]
+                h = nn.relu(nn.LayerNorm(dtype=cdt)(nn.Dense(H, dtype=cdt)(h)))
+            return nn.Dense(1, dtype=cdt)(h)[..., 0].astype(jnp.float32)
 
     def ensemble(num):
         return nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=0,
@@ -256,21 +261,35 @@ def batch_sweep(batches):
            "batches": {}}
     path = os.path.join(ARGS.out, "bench_learner_batches.json")
     os.makedirs(ARGS.out, exist_ok=True)
+    dtypes = [d.strip() for d in ARGS.critic_dtypes.split(",") if d.strip()]
+    bad = [d for d in dtypes if d not in rl_config.CRITIC_DTYPES]
+    if bad or not dtypes:
+        raise SystemExit(f"--critic-dtypes: each one of {rl_config.CRITIC_DTYPES}, got {ARGS.critic_dtypes!r}")
+    res["critic_dtypes"] = dtypes
     for b in batches:
         B = b
         row = {}
-        learner, ours_update = ours_update_fn(1)
-        ours = jax.jit(ours_update, donate_argnums=0)
-        st = jax.jit(learner.init)(jax.random.PRNGKey(0), HP)
-        bench(f"findjax_b{b}", lambda s, k: ours(s, k, HP), st, jax.random.PRNGKey, 1, row, per=0)
-        if not ARGS.skip_flax:
-            f_init, f_update = build_flax(1)
+        for dt in dtypes:
+            tag = "" if dt == "float32" else "_bf16"  # float32 keeps the earlier files' names
+            learner, ours_update = ours_update_fn(1, dt)
+            ours = jax.jit(ours_update, donate_argnums=0)
+            st = jax.jit(learner.init)(jax.random.PRNGKey(0), HP)
+            bench(f"findjax{tag}_b{b}", lambda s, k: ours(s, k, HP), st, jax.random.PRNGKey, 1, row, per=0)
+            if ARGS.skip_flax:
+                continue
+            f_init, f_update = build_flax(1, dt)
             flax_j = jax.jit(f_update, donate_argnums=0)
-            bench(f"flax_optax_b{b}", flax_j, jax.jit(f_init)(jax.random.PRNGKey(0)), jax.random.PRNGKey, 1, row,
-                  per=0)
-            row["ratio_findjax_over_flax"] = (row[f"findjax_b{b}"]["samples_per_s"]
-                                              / row[f"flax_optax_b{b}"]["samples_per_s"])
-            print(f"batch {b}: findjax / flax samples/s = {row['ratio_findjax_over_flax']:.3f}", flush=True)
+            bench(f"flax_optax{tag}_b{b}", flax_j, jax.jit(f_init)(jax.random.PRNGKey(0)), jax.random.PRNGKey, 1,
+                  row, per=0)
+            row[f"ratio_findjax{tag}_over_flax{tag}"] = (row[f"findjax{tag}_b{b}"]["samples_per_s"]
+                                                         / row[f"flax_optax{tag}_b{b}"]["samples_per_s"])
+            print(f"batch {b}, {dt}: findjax / flax samples/s = {row[f'ratio_findjax{tag}_over_flax{tag}']:.3f}",
+                  flush=True)
+        if "findjax_bf16_b%d" % b in row and "flax_optax_b%d" % b in row:
+            row["ratio_findjax_bf16_over_flax"] = (row[f"findjax_bf16_b{b}"]["samples_per_s"]
+                                                   / row[f"flax_optax_b{b}"]["samples_per_s"])
+            print(f"batch {b}: findjax bfloat16 / flax float32 samples/s = {row['ratio_findjax_bf16_over_flax']:.3f}",
+                  flush=True)
         res["batches"][str(b)] = row
         with open(path, "w") as f:  # after every size: a cut run keeps what it measured
             json.dump(res, f, indent=1)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from findjax.policy import residual
-from findjax.rl import config, redq, replay
+from findjax.rl import config, networks, redq, replay
 
 CFG = config.LearnerConfig(action_space=config.box_space((-1.0, -1.0), (1.0, 1.0)), encoder="identity", obs_dim=4,
                            proprio_dim=0, lang_dim=0, hidden=(32, 32), num_q=10, num_min_q=2, utd=10, actor_every=5,
@@ -379,6 +379,38 @@ def test_microbatched_critic_gradient_is_the_same_update(fx):
     _same_update(fx, {"critic_microbatches": 8}, 64, 14, rtol=2e-5, atol=2e-6)
     with pytest.raises(ValueError, match="critic_microbatches"):
         dataclasses.replace(CFG, critic_microbatches=3)
+
+
+def test_bfloat16_critic_tracks_the_float32_update(fx):
+    """LearnerConfig.critic_dtype = "bfloat16": the critic's matmuls run in bfloat16 (in the lowered program), its Q
+    comes back float32 and within bfloat16's rounding of the float32 critic's; one update (10 critic + 2 actor
+    steps) on the same rows keeps every parameter and optimiser leaf float32 and moves each critic leaf as the
+    float32 update does, to a few percent; an unknown dtype is refused."""
+    net32 = networks.make_critic(6, 2, (32, 32), 10)
+    net16 = networks.make_critic(6, 2, (32, 32), 10, compute_dtype="bfloat16")
+    p = net32.init(jax.random.PRNGKey(5))
+    x, a = jax.random.normal(jax.random.PRNGKey(6), (64, 6)), jax.random.uniform(jax.random.PRNGKey(7), (64, 2))
+    q32, q16 = net32.apply(p, x, a), jax.jit(net16.apply)(p, x, a)
+    assert q16.dtype == jnp.float32 and "bf16" in jax.jit(net16.apply).lower(p, x, a).as_text()
+    err = float(jnp.max(jnp.abs(q16 - q32)) / jnp.max(jnp.abs(q32)))
+    assert 0.0 < err < 3e-2, err
+
+    hp = config.default_hparams(CFG)
+    state = fx.init(jax.random.PRNGKey(0), hp)
+    batches = jax.tree.map(lambda v: v.reshape((10, 64) + v.shape[1:]),
+                           _toy_transitions(640, jax.random.PRNGKey(3), done=0.0))
+    ref, m32 = jax.jit(fx.learner.update)(state, batches, jax.random.PRNGKey(3), hp)
+    new, m16 = jax.jit(redq.make_learner(dataclasses.replace(CFG, critic_dtype="bfloat16")).update)(
+        state, batches, jax.random.PRNGKey(3), hp)
+    assert {x.dtype for x in jax.tree.leaves(new)} <= {jnp.dtype("float32"), jnp.dtype("int32")}
+    for k in ("critic_loss", "q_mean", "target_mean"):
+        np.testing.assert_allclose(float(m16[k]), float(m32[k]), rtol=1e-2)
+    for s0, r, n in zip(*(jax.tree.leaves(t.params.critic) for t in (state, ref, new))):
+        step32, step16 = r - s0, n - s0
+        assert float(jnp.linalg.norm(step32)) > 0
+        assert float(jnp.linalg.norm(step16 - step32) / jnp.linalg.norm(step32)) < 0.1
+    with pytest.raises(ValueError, match="critic_dtype"):
+        dataclasses.replace(CFG, critic_dtype="float16")
 
 
 def test_image_encoder_learns_through_critic_only():

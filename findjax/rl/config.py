@@ -106,6 +106,7 @@ def box_space(low, high, delta_range=None) -> ActionSpace:
 # static learner configuration
 # ---------------------------------------------------------------------------------------------------------------
 ENCODER_KINDS = ("state", "image", "identity")
+CRITIC_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +126,8 @@ class LearnerConfig:
     # networks
     hidden: tuple[int, ...] = (256, 256)
     critic_layer_norm: bool = True
+    critic_dtype: str = "float32"                 # the critic's matmuls and activations: "float32" or "bfloat16"
+                                                  # (parameters, optimizer, LayerNorm moments and Q stay float32)
     actor_layer_norm: bool = False
     num_q: int = 10
     num_min_q: int = 2
@@ -166,6 +169,8 @@ class LearnerConfig:
         need(self.num_q >= 1 and 1 <= self.num_min_q <= self.num_q,
              f"need 1 <= num_min_q <= num_q, got num_min_q={self.num_min_q}, num_q={self.num_q}")
         need(self.batch_size > 0 and self.utd > 0 and self.actor_every > 0, "batch_size, utd, actor_every > 0")
+        need(self.critic_dtype in CRITIC_DTYPES, f"critic_dtype must be one of {CRITIC_DTYPES}, got "
+             f"{self.critic_dtype!r}")
         need(self.scan_unroll >= 1, f"scan_unroll must be >= 1, got {self.scan_unroll}")
         need(self.critic_microbatches >= 1 and self.batch_size % self.critic_microbatches == 0,
              f"batch_size ({self.batch_size}) must be a multiple of critic_microbatches ({self.critic_microbatches})")
@@ -225,6 +230,8 @@ SOURCES = {
     "actor_every": "REDQ: one policy update per G critic updates (RLPD: one actor update per UTD block)",
     "hidden": "REDQ / RLPD: two hidden layers of 256",
     "critic_layer_norm": "RLPD: LayerNorm in the critic (ResFiT uses it too and ablates it)",
+    "critic_dtype": "findjax: float32; bfloat16 halves the critic's activation traffic (BENCHMARKS.md, 'Learner: "
+                    "samples per second against the batch')",
     "batch_size": "REDQ / RLPD: 256",
     "critic_lr/actor_lr/temp_lr": "REDQ / RLPD: 3e-4, Adam",
     "actor_warmup": "ResFiT: 10k critic-only updates before the actor trains (default 0 here, as REDQ / RLPD)",

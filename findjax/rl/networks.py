@@ -8,7 +8,9 @@
   weights and bias start at exactly zero, so the mean correction ``tanh(0) = 0`` is exactly zero at init; the
   log-std head starts at ``log(init_std)`` with zero weights, so exploration starts small and equal everywhere.
 
-Every ``apply`` works on any leading batch shape ``[..., in]``.
+Every ``apply`` works on any leading batch shape ``[..., in]``. Parameters are float32; ``compute_dtype``
+(``make_mlp`` / ``make_critic``) runs the matmuls and stores the activations in another dtype (bfloat16: half
+the activation memory traffic), with LayerNorm's statistics in float32 and the output returned as float32.
 """
 from __future__ import annotations
 
@@ -34,7 +36,10 @@ def dense_init(key: jax.Array, n_in: int, n_out: int, scale: float = 1.0) -> dic
 
 
 def dense(p: dict, x: jax.Array) -> jax.Array:
-    return x @ p["w"] + p["b"]
+    """``x @ w + b`` in ``x``'s dtype (float32 parameters are cast to it; their gradients come back float32)."""
+    if x.dtype == p["w"].dtype:
+        return x @ p["w"] + p["b"]
+    return x @ p["w"].astype(x.dtype) + p["b"].astype(x.dtype)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float = LN_EPS) -> jax.Array:
@@ -55,13 +60,19 @@ def make_mlp(
     layer_norm: bool = False,
     activation: Callable[[jax.Array], jax.Array] = jax.nn.relu,
     final_scale: float = 1.0,
+    compute_dtype: Any = None,
 ) -> Network:
     """MLP ``in_dim -> hidden... -> out_dim``; ``out_dim=None`` returns the last hidden activation (a trunk).
 
     Each hidden layer is ``activation(LayerNorm(dense(x)))`` when ``layer_norm`` else ``activation(dense(x))``.
-    ``final_scale=0`` zero-initialises the output layer's weights (its bias is always zero).
+    ``final_scale=0`` zero-initialises the output layer's weights (its bias is always zero). ``compute_dtype``
+    (e.g. ``jnp.bfloat16``; None: the input's): the dtype of the matmuls and the hidden activations; LayerNorm's
+    moments are taken in float32 and the result is returned as float32.
     """
     hidden = tuple(int(h) for h in hidden)
+    cdt = None if compute_dtype is None else jnp.dtype(compute_dtype)
+    if cdt is not None and not jnp.issubdtype(cdt, jnp.floating):
+        raise ValueError(f"make_mlp: compute_dtype must be a floating dtype, got {cdt}")
     if in_dim <= 0 or any(h <= 0 for h in hidden):
         raise ValueError(f"make_mlp: in_dim and hidden sizes must be positive, got in_dim={in_dim}, hidden={hidden}")
     dims = (int(in_dim),) + hidden
@@ -83,14 +94,16 @@ def make_mlp(
         return params
 
     def apply(params, x):
+        if cdt is not None:
+            x = x.astype(cdt)
         for layer in params["hidden"]:
             x = dense(layer, x)
             if layer_norm:
-                x = _layer_norm(x, layer["ln_scale"], layer["ln_bias"])
+                x = _layer_norm(x.astype(jnp.float32), layer["ln_scale"], layer["ln_bias"]).astype(x.dtype)
             x = activation(x)
         if out_dim is not None:
             x = dense(params["out"], x)
-        return x
+        return x if cdt is None else x.astype(jnp.float32)
 
     return Network(init, apply)
 
@@ -112,9 +125,11 @@ def make_ensemble(net: Network, num: int) -> Network:
     return Network(init, apply)
 
 
-def make_critic(x_dim: int, act_dim: int, hidden: Sequence[int], num_q: int, *, layer_norm: bool = True) -> Network:
-    """Ensemble critic: ``apply(params, x, a) -> [num_q, ...]`` (Q of each head for input ``concat(x, a)``)."""
-    head = make_mlp(x_dim + act_dim, hidden, 1, layer_norm=layer_norm)
+def make_critic(x_dim: int, act_dim: int, hidden: Sequence[int], num_q: int, *, layer_norm: bool = True,
+                compute_dtype: Any = None) -> Network:
+    """Ensemble critic: ``apply(params, x, a) -> [num_q, ...]`` (Q of each head for input ``concat(x, a)``;
+    float32 whatever ``compute_dtype`` the heads run in)."""
+    head = make_mlp(x_dim + act_dim, hidden, 1, layer_norm=layer_norm, compute_dtype=compute_dtype)
     ens = make_ensemble(Network(head.init, lambda p, xa: head.apply(p, xa)[..., 0]), num_q)
 
     def apply(params, x, a):

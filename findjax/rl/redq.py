@@ -114,7 +114,8 @@ def make_learner(cfg: LearnerConfig = LearnerConfig(), axis_name=None, encoder: 
     actor_net = networks.make_residual_actor(
         x_dim + A, A, cfg.hidden, layer_norm=cfg.actor_layer_norm, init_std=cfg.init_std,
         log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, fixed_std=cfg.fixed_std)
-    critic_net = networks.make_critic(x_dim, A, cfg.hidden, cfg.num_q, layer_norm=cfg.critic_layer_norm)
+    critic_net = networks.make_critic(x_dim, A, cfg.hidden, cfg.num_q, layer_norm=cfg.critic_layer_norm,
+                                      compute_dtype=None if cfg.critic_dtype == "float32" else cfg.critic_dtype)
     nets = L.Nets(cfg, enc, lang, actor_net, critic_net, axis_name)
     opt = adam_lib.adam(b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps)
     G, K = cfg.utd // cfg.actor_every, cfg.actor_every
