@@ -27,7 +27,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_sim import bench_mjx  # noqa: E402
 
 from findjax.train.config import parse_overrides  # noqa: E402
-from findjax.train.run import Trainer, _empty_offline, _fold, _member_keys, members_of, resolve_run  # noqa: E402
+from findjax.train.run import (Trainer, empty_offline, fold_keys, member_keys, members_of,  # noqa: E402
+                               resolve_run)
 from findjax.sim.workspace import Workspace  # noqa: E402
 
 
@@ -48,10 +49,10 @@ def bench_train(preset: str, base: dict, size: int, chunk_steps: int, chunks: in
                                          size, chunk_steps))
     rows, hp, lp = members_of(res, None)
     tr = Trainer(res, 1)
-    keys = _member_keys(0, rows)
-    state = tr.init(_fold(keys, 0), hp, lp, _empty_offline(res.train, 1))
+    keys = member_keys(0, rows)
+    state = tr.init(fold_keys(keys, 0), hp, lp, empty_offline(res.train, 1))
     t0 = time.perf_counter()
-    state, m = tr.chunk(state, _fold(keys, 1), hp, lp)  # compiles; fills the first batch
+    state, m = tr.chunk(state, fold_keys(keys, 1), hp, lp)  # compiles; fills the first batch
     jax.block_until_ready(state)
     first_s = time.perf_counter() - t0
     warm_steps = -(-batch // size)  # vectorised steps before the learner's first update
@@ -61,7 +62,7 @@ def bench_train(preset: str, base: dict, size: int, chunk_steps: int, chunks: in
     times = []
     for c in range(chunks):
         t0 = time.perf_counter()
-        state, m = tr.chunk(state, _fold(keys, 2 + c), hp, lp)
+        state, m = tr.chunk(state, fold_keys(keys, 2 + c), hp, lp)
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     dt = float(np.median(times))

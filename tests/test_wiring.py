@@ -23,11 +23,11 @@ def fed(tiny_trainer):
     tr = tiny_trainer
     res = run.resolve_run("cpu", TINY)
     rows, hp, lp = run.members_of(res, None)
-    keys = run._member_keys(res.run.seed + 1, rows)
-    state = tr.init(run._fold(keys, run.INIT_STREAM), hp, lp, run._empty_offline(res.train, 1))
+    keys = run.member_keys(res.run.seed + 1, rows)
+    state = tr.init(run.fold_keys(keys, run.INIT_STREAM), hp, lp, run.empty_offline(res.train, 1))
     ms = []
     for c in range(CHUNKS):
-        state, m = tr.chunk(state, run._fold(run._fold(keys, run.CHUNK_STREAM), c), hp, lp)
+        state, m = tr.chunk(state, run.fold_keys(run.fold_keys(keys, run.CHUNK_STREAM), c), hp, lp)
         ms.append(jax.device_get(m))
     m = {k: np.concatenate([np.asarray(x[k])[0] for x in ms]) for k in ("ended", "task", "reward", "success",
                                                                        "intervention", "residual_norm", "gate_open",

@@ -204,12 +204,15 @@ def chunk_episodes(ended: np.ndarray, task: np.ndarray, judged: np.ndarray, orac
     return rec, window
 
 
-def _member_keys(seed: int, rows: list[dict]) -> jax.Array:
+def member_keys(seed: int, rows: list[dict]) -> jax.Array:
+    """One key per member row (``members_of``): the run's seed folded with the row's seed index, so a seed's
+    random streams are the same whichever variant or position it has in a sweep."""
     base = jax.random.PRNGKey(seed)
     return jnp.stack([jax.random.fold_in(base, r["seed_index"]) for r in rows])
 
 
-def _fold(keys, i: int):
+def fold_keys(keys, i: int):
+    """Every member's key folded with ``i``: a stream (``INIT_STREAM``, ``CHUNK_STREAM``, ...) or a chunk index."""
     return jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)
 
 
@@ -276,7 +279,7 @@ def _transition_spec(cfg):
     return R.transition_spec((L.Z_SIZE,), cfg.learner.proprio_dim, cfg.learner.act_dim)
 
 
-def _empty_offline(cfg, n: int):
+def empty_offline(cfg, n: int):
     """``n`` members' empty offline buffers of ``cfg.offline_capacity`` rows (the shape a checkpoint restores)."""
     from findjax.rl import replay as R
 
@@ -383,15 +386,15 @@ def run(
     if demo_info is not None:
         runs.write_json(outdir, runs.DEMOS, demo_info)
 
-    keys = _member_keys(rc.seed, rows)
-    chunk_keys, eval_keys = _fold(keys, CHUNK_STREAM), _fold(keys, EVAL_STREAM)
+    keys = member_keys(rc.seed, rows)
+    chunk_keys, eval_keys = fold_keys(keys, CHUNK_STREAM), fold_keys(keys, EVAL_STREAM)
     t_start = time.perf_counter()
 
     if offline is None:  # no demonstrations, or resuming (the restore fills it): an empty buffer of the run's size,
-        offline = _empty_offline(cfg, S)  # passed in either way, so runs with and without demos share one init program
+        offline = empty_offline(cfg, S)  # passed in either way, so runs with and without demos share one init program
     if not quiet:
         print(compile_notice(preset), flush=True)
-    state = tr.init(_fold(keys, INIT_STREAM), hp, lp, offline)
+    state = tr.init(fold_keys(keys, INIT_STREAM), hp, lp, offline)
     start_chunk, windows, evals_done = 0, [[] for _ in range(S)], 0
     if resume and latest is not None:
         restored = ckpts.restore(like={"state": state})  # the newest readable one
@@ -416,7 +419,7 @@ def run(
         if evaluate is None:
             return None, []
         t0 = time.perf_counter()
-        r = evaluate(_fold(eval_keys, index), st.learner.params, hp)
+        r = evaluate(fold_keys(eval_keys, index), st.learner.params, hp)
         rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
         dt = time.perf_counter() - t0
         recs = []
@@ -456,7 +459,7 @@ def run(
                     ckpts.save(c, {"state": state}, {"chunk": c, "windows": windows, "evals": evals_done})
                 break
         tc, compile0 = time.perf_counter(), _compile.seconds()
-        state, m = tr.chunk(state, _fold(chunk_keys, c), hp, lp)
+        state, m = tr.chunk(state, fold_keys(chunk_keys, c), hp, lp)
         # one transfer per chunk: the chunk's metrics and the counters the log reads
         m, h = jax.device_get((m, dict(
             env_steps=state.env_steps, updates=state.updates, critic_steps=state.learner.step,
@@ -549,7 +552,7 @@ def evaluate_members(res: Resolved, rows: list[dict], hp: Hparams, params, rollo
     if trainer is None:
         res = res._replace(run=dataclasses.replace(res.run, eval_rollouts=int(rollouts)))
         trainer = Trainer(res, len(rows))
-    r = trainer.evaluate(_member_keys(seed, rows), params, hp)
+    r = trainer.evaluate(member_keys(seed, rows), params, hp)
     rates, counts = task_rates(r.success, r.feasible)  # [S, 8]
     return [{**row, "mean_success": float(rates[i].mean()),
              "success": {NAMES[t]: float(rates[i][t]) for t in range(8)},
@@ -582,9 +585,9 @@ def evaluate_checkpoint(run_dir: str, step: int | None = None, rollouts: int | N
     rows, hp, lp = members_of(res, variants)
     res = res._replace(train=dataclasses.replace(res.train, offline_capacity=config["train"]["offline_capacity"]))
     tr = trainer or Trainer(res, len(rows))
-    keys = _member_keys(res.run.seed, rows)
-    offline = _empty_offline(res.train, len(rows))
-    like = {"state": jax.eval_shape(tr.init, _fold(keys, INIT_STREAM), hp, lp, offline)}
+    keys = member_keys(res.run.seed, rows)
+    offline = empty_offline(res.train, len(rows))
+    like = {"state": jax.eval_shape(tr.init, fold_keys(keys, INIT_STREAM), hp, lp, offline)}
     restored = CheckpointManager(p / runs.CHECKPOINTS, keep=None).restore(step, like=like)
     members = evaluate_members(res, rows, hp, restored.tree["state"].learner.params, res.run.eval_rollouts, seed,
                                trainer=tr)
