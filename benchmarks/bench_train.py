@@ -20,7 +20,6 @@ import time
 
 import findjax  # noqa: F401
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
