@@ -409,7 +409,9 @@ def test_sweep_table_reads_the_run_folder_and_its_archive(reference, tmp_path, c
 
 class _Clock:
     """A stand-in for ``time`` inside findjax.train.run: it stands still except where the trainer's programs run,
-    each chunk taking ``chunk_s`` and each evaluation ``eval_s`` (so the budget's prediction is checked exactly)."""
+    each chunk taking ``chunk_s`` and each evaluation ``eval_s`` (so the budget's prediction is checked exactly).
+    The budget reads only the clock, so after its first real call each program's result is handed back again
+    (``_OUTPUTS``, shared by every clock): the cases below cost the run's bookkeeping, not its programs."""
 
     def __init__(self, chunk_s, eval_s):
         self.now, self.chunk_s, self.eval_s = 0.0, chunk_s, eval_s
@@ -428,13 +430,22 @@ class _Clock:
 
             def chunk(self, *a):
                 clock.now += clock.chunk_s
-                return trainer.chunk(*a)
+                return _once("chunk", trainer.chunk, *a)
 
             def evaluate(self, *a):
                 clock.now += clock.eval_s
-                return trainer.evaluate(*a)
+                return _once("evaluate", trainer.evaluate, *a)
 
         return Timed()
+
+
+_OUTPUTS: dict = {}
+
+
+def _once(name, fn, *args):
+    if name not in _OUTPUTS:
+        _OUTPUTS[name] = fn(*args)
+    return _OUTPUTS[name]
 
 
 @pytest.mark.parametrize("deadline, reserve, chunks_done", [(3350.0, 0.0, 3), (3350.0, 100.0, 2), (3250.0, 0.0, 2)])
