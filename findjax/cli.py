@@ -542,9 +542,10 @@ def _user_errors() -> tuple:
     from findjax.io.checkpoint import CheckpointError
     from findjax.io.lerobot import LeRobotFormatError
     from findjax.io.runs import RunFolderError
+    from findjax.sim.workspace import WarpUnavailable
     from findjax.train.config import ConfigError
 
-    return (_UsageError, ConfigError, RunFolderError, CheckpointError, LeRobotFormatError)
+    return (_UsageError, ConfigError, RunFolderError, CheckpointError, LeRobotFormatError, WarpUnavailable)
 
 
 _SIM_COMMANDS = {"train", "sweep", "eval", "rollout", "demos", "robot", "vlm-dataset"}

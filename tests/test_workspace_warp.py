@@ -95,9 +95,18 @@ def test_restart_on_warp_touches_only_selected_workspaces(wsw):
 
 
 @pytest.mark.skipif(HAS_WARP, reason="warp-lang is installed here")
-def test_asking_for_warp_without_warp_lang_is_a_clear_error():
-    with pytest.raises(RuntimeError, match="warp-lang"):
+def test_asking_for_warp_without_warp_lang_is_a_clear_error(tmp_path, capsys):
+    """The library raises WarpUnavailable naming warp-lang; a command reports it in one line, exit status 2."""
+    from findjax import cli
+    from findjax.sim.workspace import WarpUnavailable
+
+    with pytest.raises(WarpUnavailable, match="warp-lang"):
         Workspace(SimConfig(impl="warp"))
+    assert cli.main(["train", "--no-compile-cache", "--out", str(tmp_path / "run"),
+                     "--set", "train.sim.impl=warp"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("findjax train: SimConfig.impl='warp' needs warp-lang"), err
+    assert not any("Traceback" in line for line in err)
 
 
 def test_bad_impl_and_budgets_are_rejected():

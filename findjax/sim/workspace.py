@@ -64,6 +64,10 @@ FINGER_OPEN = 0.04
 DOWN_QUAT = (0.0, 1.0, 0.0, 0.0)
 
 
+class WarpUnavailable(RuntimeError):
+    """``SimConfig.impl="warp"`` where warp-lang does not import (the commands report it in one line)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static simulation settings (closed over by the jitted functions; change them -> one new program)."""
@@ -179,8 +183,8 @@ class Workspace:
             from mujoco.mjx import warp as mjxw
 
             if not mjxw.WARP_INSTALLED:
-                raise RuntimeError("SimConfig.impl='warp' needs warp-lang (pip install 'findjax[warp]'), which does "
-                                   "not import here")
+                raise WarpUnavailable("SimConfig.impl='warp' needs warp-lang (pip install 'findjax[warp]'), which "
+                                      "does not import here")
             import warp
 
             # no banner or per-kernel load lines on stdout (commands print JSON there); warnings still show
