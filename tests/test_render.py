@@ -148,6 +148,16 @@ def test_png_and_mp4_round_trip(ws, tmp_path):
     assert len(R.render_rollout(ws, q[:3], tmp_path / "dir", size=(64, 80))) == 3
 
 
+def _fresh_python(code: str):
+    """``code`` in a new interpreter with MUJOCO_GL unset (this checkout first on its path); it must exit 0."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r
+
+
 def test_headless_default_when_mujoco_was_imported_first(tmp_path):
     """MUJOCO_GL unset and mujoco imported before findjax.sim.render: rendering still works (EGL)."""
     code = (
@@ -158,11 +168,7 @@ def test_headless_default_when_mujoco_was_imported_first(tmp_path):
         "f = R.render_frames(m, np.zeros(0), cameras=(-1,), size=(32, 32))\n"
         "import os; print(os.environ['MUJOCO_GL'], f.shape, int(f[0, ..., 0].max()))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = _fresh_python(code)
     gl, shape, red = r.stdout.split(" ", 1)[0], r.stdout.split("(")[1].split(")")[0], int(r.stdout.split()[-1])
     assert gl == "egl" and shape == "1, 32, 32, 3" and red > 100
 
@@ -178,10 +184,6 @@ def test_no_gl_library_leaves_mujoco_importable():
         "name, msg = R.gl_backend()\n"
         "print(repr(os.environ.get('MUJOCO_GL')), name, msg)\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = _fresh_python(code)
     assert r.stdout.startswith("None None no OpenGL backend: MUJOCO_GL is unset"), r.stdout
     assert "libegl1" in r.stdout and "libosmesa6" in r.stdout
