@@ -285,7 +285,7 @@ def batch_sweep(batches):
                                                          / row[f"flax_optax{tag}_b{b}"]["samples_per_s"])
             print(f"batch {b}, {dt}: findjax / flax samples/s = {row[f'ratio_findjax{tag}_over_flax{tag}']:.3f}",
                   flush=True)
-        if "findjax_bf16_b%d" % b in row and "flax_optax_b%d" % b in row:
+        if f"findjax_bf16_b{b}" in row and f"flax_optax_b{b}" in row:
             row["ratio_findjax_bf16_over_flax"] = (row[f"findjax_bf16_b{b}"]["samples_per_s"]
                                                    / row[f"flax_optax_b{b}"]["samples_per_s"])
             print(f"batch {b}: findjax bfloat16 / flax float32 samples/s = {row['ratio_findjax_bf16_over_flax']:.3f}",

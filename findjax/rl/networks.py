@@ -67,7 +67,8 @@ def make_mlp(
     Each hidden layer is ``activation(LayerNorm(dense(x)))`` when ``layer_norm`` else ``activation(dense(x))``.
     ``final_scale=0`` zero-initialises the output layer's weights (its bias is always zero). ``compute_dtype``
     (e.g. ``jnp.bfloat16``; None: the input's): the dtype of the matmuls and the hidden activations; LayerNorm's
-    moments are taken in float32 and the result is returned as float32.
+    moments are taken in float32 and the result is returned as float32. The input is cast too, so in bfloat16
+    its values keep 8 significant bits (a position of 0.5 m to ~2 mm).
     """
     hidden = tuple(int(h) for h in hidden)
     cdt = None if compute_dtype is None else jnp.dtype(compute_dtype)
