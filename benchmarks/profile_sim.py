@@ -7,8 +7,11 @@ workspace's own work (IK, checks) whose HLO op it ran.
 XLA replays most kernels of a loop body as CUDA graphs, whose kernels the trace does not name: run with command
 buffers off (the flag above) so that every kernel carries its HLO op. The stages are told apart by named scopes
 that this script wraps around MJX's stage functions for the trace (MJX names only its top-level stages).
-Output: one JSON (``--out``) with, per size, kernel milliseconds per category, their shares, and the traced and
-untraced wall time of one call.
+Under ``--impl warp`` MJX hands the physics to MuJoCo Warp's kernels, which run inside one XLA custom call and carry
+no HLO op of their own: each is attributed by its kernel name to the MuJoCo Warp module that defines it
+(collision, constraint, solver, smooth, forward, ...); XLA's own kernels (the IK, the loop's checks) still go by op.
+Output: one JSON (``--out``) with, per size, kernel milliseconds per category, their shares, the largest kernels,
+and the traced and untraced wall time of one call.
 """
 from __future__ import annotations
 
@@ -84,29 +87,87 @@ def categorize(op_name: str) -> str:
     return "loop (sanitize, checks, select, scan)"
 
 
-def kernel_times(trace_dir: str) -> dict:
-    """hlo_op -> summed GPU kernel ns, from the newest xplane under ``trace_dir``."""
+# MuJoCo Warp's modules -> the stage their kernels count under (``--impl warp``)
+WARP_STAGES = {
+    "collision": "collision", "broadphase": "collision", "ray": "collision",
+    "constraint": "constraint rows",
+    "solver": "constraint solve", "block_cholesky": "constraint solve",
+    "smooth": "kinematics, mass matrix, rne", "support": "kinematics, mass matrix, rne",
+    "passive": "velocity (rne, passive)",
+    "forward": "actuation, acceleration, integrate",
+    "sensor": "sensors", "sleep": "sleep / islands", "island": "sleep / islands",
+}
+
+
+def warp_kernel_modules() -> dict:
+    """Function name -> MuJoCo Warp module (``solver``, ``collision_primitive``, ...) for every ``def`` in its
+    sources: a Warp kernel's CUDA name starts with the name of the function (or kernel factory) it came from."""
+    import importlib.util
+
+    mjx = os.path.dirname(importlib.util.find_spec("mujoco.mjx").origin)  # no import of warp itself
+    names, seen = {}, collections.Counter()
+    for path in sorted(glob.glob(os.path.join(mjx, "third_party", "mujoco_warp", "_src", "*.py"))):
+        mod = os.path.basename(path)[:-3]
+        if mod.endswith("_test"):
+            continue
+        for name in set(re.findall(r"^\s*def\s+(\w+)\s*\(", open(path).read(), flags=re.M)):
+            seen[name.strip("_")] += 1
+            names[name.strip("_")] = mod
+    return {k: v for k, v in names.items() if seen[k] == 1 and len(k) >= 4}  # names of one module only
+
+
+def warp_stage(kernel: str, modules: dict) -> str | None:
+    """The stage of a Warp kernel from its CUDA name (``<function>_<hash>_cuda_kernel_forward``): the longest run of
+    its underscore-separated words that names a function of exactly one MuJoCo Warp module; None if none does."""
+    core = re.sub(r"(_[0-9a-f]{6,})?_cuda_kernel_(forward|backward)$", "", kernel)
+    words = [w for w in core.split("_") if w]
+    best = None
+    for i in range(len(words)):
+        for j in range(len(words), i, -1):
+            cand = "_".join(words[i:j])
+            if cand in modules and len(cand) > len(best or ""):
+                best = cand
+    if best is None:
+        return None
+    mod = modules[best]
+    for key, stage in WARP_STAGES.items():
+        if mod.startswith(key):
+            return stage
+    return f"other warp ({mod})"
+
+
+def kernel_times(trace_dir: str) -> tuple[dict, dict]:
+    """(hlo_op -> summed GPU kernel ns, kernel name -> ns of the kernels that carry no hlo_op or a custom call's) from the newest
+    xplane under ``trace_dir``."""
     from jax.profiler import ProfileData
 
     path = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True))[-1]
     pd = ProfileData.from_file(path)
     per_line = collections.defaultdict(lambda: collections.Counter())
+    unnamed = collections.defaultdict(lambda: collections.Counter())
     for plane in pd.planes:
         for line in plane.lines:
             for ev in line.events:
                 op = dict(ev.stats).get("hlo_op")
                 if op:
                     per_line[(plane.name, line.name)][op] += ev.duration_ns
+                if "GPU" in plane.name and (not op or "ffi_call" in op or "custom-call" in op):
+                    # Warp's kernels run inside XLA's custom call and carry its op: keep their own names
+                    unnamed[(plane.name, line.name)][ev.name] += ev.duration_ns
     gpu = {k: v for k, v in per_line.items() if "GPU" in k[0]}
     per_line = {k[1]: v for k, v in (gpu or per_line).items()}  # the host's ops only where no GPU ran (a CPU check)
     streams = [n for n in per_line if n.lower().startswith("stream")] or list(per_line)
     total = collections.Counter()
     for n in streams:
         total.update(per_line[n])
-    return dict(total)
+    kernels = collections.Counter()
+    for (_, line), c in unnamed.items():
+        if line.lower().startswith("stream"):
+            kernels.update(c)
+    return dict(total), dict(kernels)
 
 
-def profile_size(ws, n: int, steps: int) -> dict:
+def profile_size(ws, n: int, steps: int, warp_modules: dict | None = None) -> dict:
     from findjax.sim.rollout import fresh_states, make_rollout
 
     states = fresh_states(ws, n)
@@ -131,11 +192,19 @@ def profile_size(ws, n: int, steps: int) -> dict:
     jax.block_until_ready(states)
     traced_s = time.perf_counter() - t0
     jax.profiler.stop_trace()
-    kt = kernel_times(tdir)
+    kt, by_name = kernel_times(tdir)
     cats = collections.Counter()
     unknown = 0
     loop_ops = collections.Counter()
+    top_warp = collections.Counter()
+    if warp_modules is not None:
+        for name, ns in by_name.items():
+            stage = warp_stage(name, warp_modules) or "(warp kernel of no known module)"
+            cats[stage] += ns
+            top_warp[f"{stage}: {name[:100]}"] += ns
     for op, ns in kt.items():
+        if warp_modules is not None and ("ffi_call" in op or "custom-call" in op):
+            continue  # counted kernel by kernel above
         if op in scopes:
             cat = categorize(scopes[op])
             if cat.startswith("loop"):
@@ -163,6 +232,8 @@ def profile_size(ws, n: int, steps: int) -> dict:
         "share": {k: round(v / max(total_ns, 1), 4) for k, v in cats.most_common()},
         "n_kernel_ops": len(kt), "ops_not_in_module_text": unknown,
         "top_loop_ops_ms": {k: round(v / 1e6, 3) for k, v in loop_ops.most_common(12)},
+        "top_warp_kernels_ms": {k: round(v / 1e6, 3) for k, v in top_warp.most_common(25)},
+        "kernels_without_op": len(by_name),
         "unstable": int(states.unstable.sum()), **cost,
     }
 
@@ -178,11 +249,12 @@ def main(argv=None):
 
     _scope_mjx_stages()
     ws = Workspace(SimConfig(impl=a.impl))
+    warp_modules = warp_kernel_modules() if a.impl == "warp" else None
     res = {"device": str(jax.devices()[0]), "jax": jax.__version__, "impl": a.impl,
            "xla_flags": os.environ.get("XLA_FLAGS", "")}
     for n in [int(s) for s in a.sizes.split(",")]:
         try:
-            res[f"N{n}"] = r = profile_size(ws, n, a.steps)
+            res[f"N{n}"] = r = profile_size(ws, n, a.steps, warp_modules)
         except Exception as e:  # keep the other sizes
             res[f"N{n}"] = r = {"error": repr(e)}
         print(json.dumps(r), flush=True)

@@ -312,6 +312,16 @@ def test_bc_term_counts_an_unreachable_demonstration_at_the_residuals_bound(fx):
     assert bc_of([0.45, 0.0]) < at_bound                                  # inside: the distance itself
     # with the residual at ~0 (zero mean, std 0.05), at the bound the first dimension's distance is ~1 unit
     np.testing.assert_allclose(at_bound, 0.5 * 1.0 + 0.5 * 0.0, atol=0.02)
+    # gripper_scale widens the last dimension's bound alone: 0.9 is then inside it (reach 1.0), 1.5 past it
+    hp2 = hp._replace(gripper_scale=jnp.float32(2.0))
+
+    def bc2(demo):
+        batch = one_step(obs, base, jnp.broadcast_to(jnp.asarray(demo, jnp.float32), (8, 2)), jnp.zeros(8))
+        return float(fx.learner.actor_loss(state.params, state.log_temp, batch, k, hp2)[1]["bc"])
+
+    np.testing.assert_allclose(bc2([0.0, 0.9]), 0.5 * 0.9 ** 2, atol=0.02)  # in units of the wider reach (1.0)
+    np.testing.assert_allclose(bc2([0.0, 1.5]), bc2([0.0, 1.0]), rtol=1e-5)
+    np.testing.assert_allclose(bc2([0.9, 0.0]), at_bound, rtol=1e-5)  # the first dimension as before
 
 
 def test_explore_scale_widens_only_the_collection_noise(fx):

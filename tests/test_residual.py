@@ -46,6 +46,14 @@ def test_combine_by_hand():
     # a quaternion that the residual cancels falls back to the base's
     a = redq.combine_actions(SPACE, base, jnp.array([0, 0, 0, -1.0, 0, 0, 0, 0]), 1.0)
     np.testing.assert_allclose(np.asarray(a)[3:7], [1, 0, 0, 0], atol=1e-7)
+    # gripper_scale multiplies the gripper's (last) term alone: x 20 reaches the whole gripper range from 0.5
+    hp = config.default_hparams(gripper_scale=20.0)
+    scales = config.residual_scales(hp, 8)
+    np.testing.assert_allclose(scales, [0.1] * 7 + [2.0], rtol=1e-6)
+    a = redq.combine_actions(SPACE, base, u, scales)
+    np.testing.assert_allclose(a, [0.53, -0.04, 0.3, *q, 1.0], rtol=1e-6, atol=1e-7)
+    a = redq.combine_actions(SPACE, base, -u, scales)
+    np.testing.assert_allclose(np.asarray(a)[[0, 7]], [0.47, 0.0], rtol=1e-6, atol=1e-7)
     # joint-velocity space: no renormalisation, only clipping
     droid = config.droid_joint_velocity_space()
     a = redq.combine_actions(droid, jnp.full(8, 0.5), jnp.ones(8), 0.2)

@@ -133,6 +133,7 @@ def test_config_errors_name_the_field():
         "loop.eps=1.5": "loop.eps",
         "train.learner.nosuch=1": "train.learner.nosuch",
         "hparams.gamma=1.0": "hparams.gamma",
+        "hparams.gripper_scale=-1": "hparams.gripper_scale",
         "train.num_workspaces=2.5": "train.num_workspaces",
         "run.eval_rollouts=-1": "run.eval_rollouts",
         "train.sim.matmul_precision=\"fast\"": "matmul_precision",

@@ -5,9 +5,10 @@
 
 - ``explore`` (bool, traced, broadcast over the batch): True samples the residual from the tanh-Gaussian (collection),
   False takes its mean (evaluation), so training and evaluation workspaces can share one vmapped step.
-- ``a_comb = clip(a_base + residual_scale * delta_range * u, low, high)`` (quaternion renormalised for ``ee_pose``).
+- ``a_comb = clip(a_base + residual_scale * delta_range * u, low, high)`` (quaternion renormalised for ``ee_pose``),
+  the gripper's term also times ``gripper_scale``.
 - gate: execute ``a_comb`` where ``meanQ(x, a_comb) - meanQ(x, a_base) > gate_delta``, else ``a_base``;
-  ``hparams.gate_on = 0`` executes ``a_comb`` always. ``residual_scale``, ``gate_delta``, ``gate_on`` are traced.
+  ``hparams.gate_on = 0`` executes ``a_comb`` always. ``residual_scale``, ``gripper_scale``, ``gate_delta``, ``gate_on`` are traced.
   Where the residual ``residual_scale * delta_range * u`` is exactly zero, ``a_base`` is executed and ``accepted``
   is False.
 
@@ -20,6 +21,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from findjax.rl.config import residual_scales
 from findjax.rl.networks import tanh_gaussian_sample
 from findjax.rl.redq import Learner, LearnerParams, gate_select
 
@@ -53,12 +55,13 @@ def make_residual_policy(learner: Learner) -> ResidualPolicy:
         u_sample, _ = tanh_gaussian_sample(mean, log_std + jnp.log(hparams.explore_scale), key)
         explore = jnp.asarray(explore, bool)
         u = jnp.where(explore[..., None] if explore.ndim else explore, u_sample, jnp.tanh(mean))
-        a_comb = learner.combine(a_base, u, hparams.residual_scale)
+        scales = residual_scales(hparams, learner.cfg.action_space.dim)
+        a_comb = learner.combine(a_base, u, scales)
         _, accepted, q_comb, q_base = gate(params, x, a_base, a_comb, hparams.gate_delta, hparams.gate_on)
         # a residual that is exactly zero executes the base and opens no gate (renormalising a_comb's quaternion
         # can move it by a rounding error, which the critic's two values then differ by)
         dr = jnp.asarray(learner.cfg.action_space.delta_range, jnp.float32)
-        accepted = accepted & jnp.any(hparams.residual_scale * dr * u != 0, axis=-1)
+        accepted = accepted & jnp.any(scales * dr * u != 0, axis=-1)
         a_exec = jnp.where(accepted[..., None], a_comb, a_base)
         return a_exec, ActInfo(a_comb, u, accepted, q_comb, q_base)
 

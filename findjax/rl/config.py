@@ -5,7 +5,7 @@ Two kinds of setting, kept apart on purpose:
 - :class:`LearnerConfig` (frozen, hashable) is closed over by ``make_learner``: network sizes, ensemble size, UTD,
   which encoder, the action space. Changing it means a new compile.
 - :class:`Hparams` is a NamedTuple of float32 scalars that crosses the jit boundary: learning rates, discount,
-  Polyak rate, ``residual_scale``, ``gate_delta``, ``gate_on``, target entropy, offline fraction, weight decay,
+  Polyak rate, ``residual_scale`` (and ``gripper_scale``), ``gate_delta``, ``gate_on``, target entropy, offline fraction, weight decay,
   clipping. ``jax.vmap`` over a stacked ``Hparams`` runs a sweep in one call.
 
 Every default names its source in :data:`SOURCES`. REDQ = Chen, Wang, Zhou, Ross, "Randomized Ensembled Double
@@ -192,6 +192,7 @@ class Hparams(NamedTuple):
     tau: jnp.ndarray                # Polyak: target <- (1 - tau) target + tau online
     target_entropy: jnp.ndarray
     residual_scale: jnp.ndarray     # alpha in a_comb = clip(a_base + alpha * delta)
+    gripper_scale: jnp.ndarray      # the gripper (last) dimension's residual is alpha * gripper_scale * delta
     gate_delta: jnp.ndarray         # execute a_comb only where meanQ(a_comb) - meanQ(a_base) > gate_delta
     gate_on: jnp.ndarray            # 1.0 gate on, 0.0 always execute a_comb
     offline_fraction: jnp.ndarray   # share of each batch drawn from the demonstrations
@@ -212,7 +213,7 @@ def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
     cfg = cfg or LearnerConfig()
     values = dict(
         critic_lr=3e-4, actor_lr=3e-4, temp_lr=3e-4, gamma=0.99, tau=0.005,
-        target_entropy=-0.5 * cfg.act_dim, residual_scale=0.1, gate_delta=0.0, gate_on=1.0,
+        target_entropy=-0.5 * cfg.act_dim, residual_scale=0.1, gripper_scale=1.0, gate_delta=0.0, gate_on=1.0,
         offline_fraction=0.5, critic_weight_decay=0.0, actor_weight_decay=0.0, max_grad_norm=float("inf"),
         init_temperature=0.01, actor_warmup=0.0, explore_scale=1.0, bc_weight=0.0,
     )
@@ -221,6 +222,14 @@ def default_hparams(cfg: LearnerConfig | None = None, **overrides) -> Hparams:
         raise ValueError(f"default_hparams: unknown field(s) {sorted(unknown)}; known: {list(Hparams._fields)}")
     values.update(overrides)
     return Hparams(**{k: jnp.asarray(values[k], jnp.float32) for k in Hparams._fields})
+
+
+def residual_scales(hp: Hparams, dim: int) -> jnp.ndarray:
+    """The residual's scale per action dimension, ``[dim]``: ``residual_scale`` everywhere, times ``gripper_scale``
+    on the last dimension (the gripper of both the ``ee_pose`` and the ``joint_velocity`` action). Times
+    ``delta_range``: the largest correction per dimension."""
+    gain = jnp.ones((dim,), jnp.float32).at[-1].set(hp.gripper_scale)
+    return hp.residual_scale * gain
 
 
 SOURCES = {
@@ -249,6 +258,8 @@ SOURCES = {
     "residual zero init": "ResFiT: the residual's last layer starts at zero, so the first policy equals the base",
     "init_std": "ResFiT: small exploration noise, a std of 0.025-0.05 of the action range; 0.05 here (learned)",
     "residual_scale": "findjax's default 0.1 of each dim's delta_range (ResFiT bounds the residual by a scale)",
+    "gripper_scale": "findjax: 1 (the gripper bounded like every other dimension); traced, so a sweep can widen the "
+                     "gripper's reach alone (experiments/RESULTS.md, 'FIND at scale')",
     "gate_delta": "FIND: gate threshold delta; 0.0 here, a sweepable value",
     "image encoder": "DrQ: 4 conv 3x3 layers of 32 channels (stride 2, 1, 1, 1), linear 50, LayerNorm, tanh; "
                      "random shift of 4 pixels",

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from findjax.rl import networks
-from findjax.rl.config import ActionSpace, LearnerConfig
+from findjax.rl.config import ActionSpace, LearnerConfig, residual_scales
 from findjax.rl.replay import Transition
 
 
@@ -44,7 +44,8 @@ class Nets(NamedTuple):
 
 def combine_actions(space: ActionSpace, a_base: jax.Array, u: jax.Array, residual_scale) -> jax.Array:
     """``clip(a_base + residual_scale * delta_range * u, low, high)``; for ``ee_pose`` the quaternion (3:7) is then
-    renormalised (falling back to the base's quaternion if the sum is ~0). ``residual_scale`` may be traced."""
+    renormalised (falling back to the base's quaternion if the sum is ~0). ``residual_scale``: a scalar or one per
+    dimension (``rl.config.residual_scales``), traced or not."""
     low = jnp.asarray(space.low, jnp.float32)
     high = jnp.asarray(space.high, jnp.float32)
     dr = jnp.asarray(space.delta_range, jnp.float32)
@@ -114,7 +115,7 @@ def critic_target(nets: Nets, params, target, log_temp, batch: Transition, k_aug
     x_next = jax.lax.stop_gradient(features(nets, params.encoder, params.lang, batch.next_obs, batch.next_proprio,
                                             batch.task, k_aug))
     u_next, logp_next = sample_batch(nets, params.actor, x_next, batch.next_base_action, k_pi)
-    a_next = combine_actions(nets.space, batch.next_base_action, u_next, hp.residual_scale)
+    a_next = combine_actions(nets.space, batch.next_base_action, u_next, residual_scales(hp, nets.space.dim))
     xt_next = features(nets, target.encoder, target.lang, batch.next_obs, batch.next_proprio, batch.task, k_aug)
     heads = draw_heads(k_sub, cfg.num_q, cfg.num_min_q)  # M of N without replacement
     q_next = jnp.min(nets.critic.apply(networks.subset_heads(target.critic, heads), xt_next, a_next), axis=0)
@@ -147,10 +148,11 @@ def actor_loss(nets: Nets, params, log_temp, batch: Transition, k_aug, k_pi, hp)
     x = jax.lax.stop_gradient(features(nets, params.encoder, params.lang, batch.obs, batch.proprio, batch.task,
                                        k_aug))
     u, logp = sample_batch(nets, params.actor, x, batch.base_action, k_pi)
-    a = combine_actions(nets.space, batch.base_action, u, hp.residual_scale)
+    scales = residual_scales(hp, nets.space.dim)
+    a = combine_actions(nets.space, batch.base_action, u, scales)
     q = jnp.mean(nets.critic.apply(jax.lax.stop_gradient(params.critic), x, a), axis=0)
     temp = jax.lax.stop_gradient(jnp.exp(log_temp))
-    reach = hp.residual_scale * jnp.asarray(nets.space.delta_range, jnp.float32)
+    reach = scales * jnp.asarray(nets.space.delta_range, jnp.float32)
     unit = reach + 1e-6
     target = jnp.clip(batch.action, batch.base_action - reach, batch.base_action + reach)
     bc = jnp.mean(jnp.square((a - target) / unit), axis=-1)

@@ -318,6 +318,7 @@ def _check_hparams(hp: Mapping) -> None:
         "gamma": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
         "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
         "residual_scale": (lambda v: 0 <= v <= 1 and math.isfinite(v), "must be in [0, 1]"),
+        "gripper_scale": (lambda v: v >= 0 and math.isfinite(v), "must be finite and >= 0"),
         "gate_on": (lambda v: v in (0.0, 1.0), "must be 0 or 1"),
         "offline_fraction": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
         "critic_weight_decay": (lambda v: v >= 0, "must be >= 0"),
