@@ -6,7 +6,7 @@
 #
 #   bash benchmarks/gpu.sh sim playground learner   # sections: sim simvar playground learner calibrate
 #                                                   #   reset_free train sweep study sac (any order, any subset)
-#                                                   #   profile simtune triton simbest simwarp playground_warp
+#                                                   #   profile simtune triton simbest simwarp simwarptune playground_warp
 #                                                   #   train_scale
 #
 # Every section writes its JSON under $OUT and its log to $OUT/<section>.log; a section that fails or runs past
@@ -59,6 +59,12 @@ for sec in "$@"; do
     simwarp)     # the workspace on MJX-Warp (needs warp-lang on the path) at 4096 / 16384
       run ${WARP_LIMIT:-300} simwarp python3 benchmarks/bench_sim.py --impl warp --sizes ${WARP_SIZES:-4096,16384} --steps 50 \
           --no-native --out "$OUT/bench_sim_warp.json" ;;
+    simwarptune) # the Warp path's candidates from its profile (BENCHMARKS.md), beside its default, at 4096 / 16384:
+                 # box-box through the primitive collider instead of GJK / EPA (native CCD off, on top of the
+                 # scene's eulerdamp off: disableflags 32768 + 131072), and fewer GJK / EPA iterations
+      run ${WTUNE_LIMIT:-300} simwarptune python3 benchmarks/bench_sim.py --impl warp --sizes 4096,16384 --steps 50 --no-native \
+          --variants "${WTUNE_VARIANTS:-nccd:disableflags=163840;ccd10:ccd_iterations=10}" \
+          --variant-sizes ${WTUNE_SIZES:-4096,16384} --out "$OUT/bench_sim_warptune.json" ;;
     playground_warp)  # the anchor under impl="warp" (Playground 0.2.0's default)
       run ${PGW_LIMIT:-240} playground_warp env PG_IMPL=warp PG_NO_CPU=1 python3 .anchors/bench_playground.py ${PG_SIZES:-4096,16384} 50 ;;
     simvar)      # what limits the scene: precision and solver variants beside the default, at 4096
