@@ -96,6 +96,14 @@ def test_act_at_init_executes_the_base(sim_policy):
     delta = np.asarray(info.a_comb - base)
     assert np.all(np.abs(delta[:, :3]) < 0.1 * 0.4) and np.any(delta != 0)  # small sampled exploration
     assert a.shape == (6, 8) and info.accepted.shape == (6,) and info.q_comb.shape == (6,)
+    # hparams.gripper_scale widens the executed gripper term alone (same sample: same key)
+    mid = base.at[:, 7].set(0.5)
+    _, one = act(state.params, z, proprio, task, mid, jax.random.PRNGKey(2), hp, True)
+    _, four = act(state.params, z, proprio, task, mid, jax.random.PRNGKey(2), hp._replace(gripper_scale=jnp.float32(4)),
+                  True)
+    np.testing.assert_array_equal(np.asarray(four.a_comb)[:, :7], np.asarray(one.a_comb)[:, :7])
+    np.testing.assert_allclose(np.asarray(four.a_comb - mid)[:, 7], 4 * np.asarray(one.a_comb - mid)[:, 7], rtol=1e-4)
+    assert np.all(np.asarray(one.a_comb - mid)[:, 7] != 0)
     # per-workspace explore flags: evaluation rows take the mean
     flags = jnp.array([True, False] * 3)
     a, info = act(state.params, z, proprio, task, base, jax.random.PRNGKey(2), hp, flags)
