@@ -105,15 +105,14 @@ def warp_kernel_modules() -> dict:
     import importlib.util
 
     mjx = os.path.dirname(importlib.util.find_spec("mujoco.mjx").origin)  # no import of warp itself
-    names, seen = {}, collections.Counter()
+    where = collections.defaultdict(set)
     for path in sorted(glob.glob(os.path.join(mjx, "third_party", "mujoco_warp", "_src", "*.py"))):
         mod = os.path.basename(path)[:-3]
         if mod.endswith("_test"):
             continue
-        for name in set(re.findall(r"^\s*def\s+(\w+)\s*\(", open(path).read(), flags=re.M)):
-            seen[name.strip("_")] += 1
-            names[name.strip("_")] = mod
-    return {k: v for k, v in names.items() if seen[k] == 1 and len(k) >= 4}  # names of one module only
+        for name in re.findall(r"^\s*def\s+(\w+)\s*\(", open(path).read(), flags=re.M):
+            where[name.strip("_")].add(mod)
+    return {k: next(iter(m)) for k, m in where.items() if len(m) == 1 and len(k) >= 4}  # names of one module only
 
 
 def warp_stage(kernel: str, modules: dict) -> str | None:
