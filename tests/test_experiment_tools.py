@@ -456,3 +456,26 @@ def test_compile_log_summary_sums_per_file_and_lists_the_longest(tmp_path, capsy
     assert "jit(chunk)" in out[6] and "gw0" in out[6] and "jit(step)" in out[7]
     with pytest.raises(SystemExit, match="no .tsv files"):
         mod.main([str(tmp_path / "empty")])
+
+
+def test_profile_sim_attributes_warp_kernels_to_their_module():
+    """benchmarks/profile_sim.py --impl warp (BENCHMARKS.md's Warp profile): a MuJoCo Warp kernel's CUDA name,
+    as the GPU trace reports it, goes to the stage of the module that defines the function it was built from
+    (read from the vendored sources, no warp import); XLA's own kernels and copies go to none."""
+    spec = importlib.util.spec_from_file_location("profile_sim", ROOT / "benchmarks" / "profile_sim.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    modules = mod.warp_kernel_modules()
+    assert modules["efc_contact_jac_dense"] == "constraint" and modules["crb_accumulate"] == "smooth"
+    want = {  # names from benchmarks/results/profile_sim_warp_h100.json
+        "ccd_kernel_builder__locals__ccd_kernel_e62c85eb_cuda_kernel_forward": "collision",
+        "_nxn_broadphase__locals__kernel_0fbdb685_cuda_kernel_forward": "collision",
+        "_efc_contact_jac_dense__locals__kernel_4179614b_cuda_kernel_forward": "constraint rows",
+        "_update_gradient_JTDAJ_dense_tiled__locals__kernel_425eff6a_cuda_kernel_forward": "constraint solve",
+        "_crb_accumulate_073a11b8_cuda_kernel_forward": "kinematics, mass matrix, rne",
+        "_gravity_force_7c63ac28_cuda_kernel_forward": "velocity (rne, passive)",
+        "_implicit_free_body_8223d975_cuda_kernel_forward": "actuation, acceleration, integrate",
+        "memset32": None,
+        "loop_select_fusion_2": None,
+    }
+    assert {k: mod.warp_stage(k, modules) for k in want} == want
