@@ -22,8 +22,11 @@ EXACT = ("vectorised_steps", "critic_updates", "episodes", "episodes_this_chunk"
          "refused_transitions") + tuple(f"tasks_sampled/{t}" for t in range(8))
 CLOSE = ("residual_norm", "gate_open")
 # float metrics: a program of another member count rounds differently (README, "the same run": parameters drift
-# apart as the updates and the contacts amplify the last bits), so the actor's residual and the learner's losses are
-# only close: up to ~12 % apart after these two chunks' 168 critic updates (2 CPU cores), the counters exact
+# apart as the updates and the contacts amplify the last bits), so they are only close, the counters exact. The
+# learner's losses: up to ~12 % apart after these two chunks' 168 critic updates (2 CPU cores). The behaviour
+# metrics (CLOSE) on the first chunk only: once the actor has moved, the gate's near-ties (the combined action's Q
+# against the base's) fall either way by rounding, and a mean over 4 workspaces follows them (on an AMD EPYC host,
+# chunk 2's residual_norm 0.0018 in the sweep against 0.0033 alone while the critic's loss agreed to 3e-4)
 CLOSE_REL = 0.25
 LEARNER = ("learner/critic_loss", "learner/q_mean")
 
@@ -59,12 +62,13 @@ def member(recs, i):
 
 
 def same(got, want, what, close=CLOSE):
-    """Counters exactly; float metrics to ``CLOSE_REL`` (a vmapped program of the same computation, rounded apart)."""
+    """Counters exactly; the learner's float metrics to ``CLOSE_REL`` (a vmapped program of the same computation,
+    rounded apart), the behaviour metrics ``close`` so on the first chunk."""
     assert len(got) == len(want) == 2, what
-    for g, w in zip(got, want):
+    for chunk, (g, w) in enumerate(zip(got, want)):
         for k in EXACT:
             assert g[k] == w[k], (what, k, g[k], w[k])
-        for k in close:
+        for k in close if chunk == 0 else ():
             assert g.get(k) == pytest.approx(w.get(k), rel=CLOSE_REL, abs=1e-6), (what, k)
         for k in LEARNER:
             if w.get(k) is None:  # no update yet
