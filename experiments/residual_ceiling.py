@@ -13,6 +13,12 @@ the end of the episode (the policy's done or the task's time limit), three rows 
   correction per task, the easiest thing for the learner to find);
 - ``offset cancelled, no early release``: also without the premature release (a residual would need the whole
   gripper range to undo it; the default residual moves the gripper command by at most 0.05).
+- with ``--bounded 0.1:1,0.1:20``: ``bounded rs:gs, offset cancelled, release held``, the oracle inside a
+  residual's box: its target is the plan without the premature release, minus the episode's offset, and what is
+  executed is the base's action moved towards it by at most ``rs * gs``-scaled reach on the gripper and ``rs`` on
+  every other dimension (``rl.config.residual_scales``, times ``delta_range``; the presets: ``rs`` 0.1, ``gs`` 1,
+  so 3.0-4.5 cm of position and 0.05 of the gripper command), clipped to the action box: the ceiling of a residual
+  with those bounds;
 - with ``--bias-scales 0.5,2``: ``base, bias x k``, the base policy with its systematic offset scaled by k (the
   oracle's bias term run backwards), for calibrating an imperfection without recompiling per value;
 - with ``--explore-scales 1,6``: ``base, collection noise x k``, the base policy with the noise the training loop
@@ -28,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 
 import findjax  # noqa: F401  (CPU XLA flags before jax starts)
@@ -48,6 +55,7 @@ from findjax.sim.workspace import Workspace
 from findjax.tasks import NAMES
 from findjax.train.config import RESIDUAL_LEARNER
 
+UNBOUNDED = (float("inf"),) * 8  # a row's reach per dimension: the oracle's target executed as it is
 # (name, imperfection, cancel the episode's whole offset, cancel only the task's bias)
 ROWS = (("base", Imperfection(), 0.0, 0.0), ("offset cancelled", Imperfection(), 1.0, 0.0),
         ("bias cancelled", Imperfection(), 0.0, 1.0),
@@ -55,17 +63,23 @@ ROWS = (("base", Imperfection(), 0.0, 0.0), ("offset cancelled", Imperfection(),
 
 
 def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: ExpertConfig = ExpertConfig()):
-    """``run(key, cancel, cancel_bias, noise) -> (success [n], feasible [n], length [n])``; ``cancel`` in [0, 1]
-    scales the oracle's correction of the whole offset, ``cancel_bias`` of the task's bias alone, ``noise`` the
-    collection noise's std in the actor's units (0: none); all traced."""
+    """``run(key, cancel, cancel_bias, noise, hold=False, reach=None) -> (success [n], feasible [n], length [n])``;
+    ``cancel`` in [0, 1] scales the oracle's correction of the whole offset, ``cancel_bias`` of the task's bias
+    alone, ``noise`` the collection noise's std in the actor's units (0: none); ``hold``: the oracle's target is the
+    plan without the premature release; ``reach`` [8]: the residual's scale per dimension (``residual_scales``),
+    the executed action then the base's moved towards the target by at most ``reach * delta_range`` and clipped to
+    the action box (``UNBOUNDED``: the target itself); all traced, so every row shares one program."""
     reset, act = make_base_policy(imp, expert)
     T = TIME_LIMIT[task]
     space = rl_config.ee_pose_space(pos_low=ws.config.ee_low, pos_high=ws.config.ee_high)
     scale = float(rl_config.default_hparams().residual_scale)
+    low, high = jnp.asarray(space.low, jnp.float32), jnp.asarray(space.high, jnp.float32)
+    dr = jnp.asarray(space.delta_range, jnp.float32)
 
     bias = task_bias(imp)[task]
 
-    def run(key, cancel, cancel_bias, noise):
+    def run(key, cancel, cancel_bias, noise, hold=False, reach=UNBOUNDED):
+        r = jnp.asarray(reach, jnp.float32) * dr
         k_lay, k_pol, k_run = jax.random.split(key, 3)
         lay = jax.vmap(lambda k: sample_layout(k, TASK_LAYOUTS[task]))(jax.random.split(k_lay, n))
         sim = jax.vmap(ws.init)(lay)
@@ -77,8 +91,12 @@ def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: Expert
             sim, st, ended, length = c
             z = jax.vmap(ws.scene_state)(sim)
             k_act, k_u = jax.random.split(k)
-            proposed, st2 = jax.vmap(act)(st, z, jax.random.split(k_act, n))
-            a = proposed.at[:, :3].add(-cancel * st.offset - cancel_bias * bias)
+            keys = jax.random.split(k_act, n)
+            proposed, st2 = jax.vmap(act)(st, z, keys)
+            held, _ = jax.vmap(act)(st._replace(early=jnp.zeros_like(st.early)), z, keys)  # same noise
+            a = jnp.where(hold, held, proposed).at[:, :3].add(-cancel * st.offset - cancel_bias * bias)
+            bounded = proposed + jnp.clip(a - proposed, -r, r)
+            a = jnp.where(jnp.all(jnp.isfinite(r)), jnp.clip(bounded, low, high), a)
             u = jnp.tanh(noise * jax.random.normal(k_u, a.shape))
             a = jnp.where(noise > 0, combine_actions(space, a, u, scale), a)  # noise 0: the rows as before
             st2 = st2.executed(proposed, a)
@@ -115,7 +133,11 @@ def main(argv=None) -> int:
     p.add_argument("--jitter-m", default="", help="the per-episode jitter's std per task, as --bias-m")
     p.add_argument("--bias-scales", default="", help="comma-separated k: add a row of the base policy with its "
                    "systematic offset times k (one compiled program for all k: the oracle's bias term at 1 - k)")
-    p.add_argument("--rows", default="", help="comma-separated row names to run (default: all)")
+    p.add_argument("--bounded", default="", help="comma-separated rs:gs: add a row of the oracle inside a "
+                   "residual's box (residual_scale rs, gripper_scale gs) that cancels the offset and holds the "
+                   "gripper through the premature release (e.g. 0.1:1,0.1:20)")
+    p.add_argument("--rows", default="", help="comma-separated row names to run (default: all; "
+                   "a comma followed by a space is part of a name, as in 'offset cancelled, no early release')")
     p.add_argument("--out", default=None, help="JSON with the table")
     a = p.parse_args(argv)
     tasks = [NAMES.index(t) if t in NAMES else int(t) for t in a.tasks.split(",")]
@@ -130,17 +152,28 @@ def main(argv=None) -> int:
                 p.error(f"--{name.replace('_', '-')}: 1 or 8 values >= 0 expected, got {arg!r}")
             change[name] = v * 8 if len(v) == 1 else v
     std = RESIDUAL_LEARNER["fixed_std"]  # the presets' exploration std (actor units)
-    rows = [r + (0.0,) for r in (ROWS[:1] if a.no_oracle else ROWS)]
+    rows = [r + (0.0, False, UNBOUNDED) for r in (ROWS[:1] if a.no_oracle else ROWS)]
     if a.rows:
-        keep = a.rows.split(",")
+        keep = re.split(r",(?! )", a.rows)  # a comma and a space belong to a row's name
         unknown = [r for r in keep if r not in [row[0] for row in ROWS]]
         if unknown:
             p.error(f"--rows: unknown row(s) {unknown}; rows are {[row[0] for row in ROWS]}")
         rows = [r for r in rows if r[0] in keep]
-    rows += [(f"base, collection noise x {k}", Imperfection(), 0.0, 0.0, float(k) * std)
+    rows += [(f"base, collection noise x {k}", Imperfection(), 0.0, 0.0, float(k) * std, False, UNBOUNDED)
              for k in filter(None, a.explore_scales.split(","))]
-    rows += [(f"base, bias x {k}", Imperfection(), 0.0, 1.0 - float(k), 0.0)
+    rows += [(f"base, bias x {k}", Imperfection(), 0.0, 1.0 - float(k), 0.0, False, UNBOUNDED)
              for k in filter(None, a.bias_scales.split(","))]
+    for spec in filter(None, a.bounded.split(",")):
+        try:
+            rs, gs = (float(x) for x in spec.split(":"))
+        except ValueError:
+            p.error(f"--bounded: rs:gs pairs of numbers expected, got {spec!r}")
+        if not (0 < rs <= 1 and 0 <= gs < float("inf")):
+            p.error(f"--bounded: rs must be in (0, 1] and gs finite and >= 0, got {spec!r}")
+        hp = rl_config.default_hparams(residual_scale=rs, gripper_scale=gs)
+        reach = tuple(float(x) for x in rl_config.residual_scales(hp, 8))
+        rows.append((f"bounded {rs:g}:{gs:g}, offset cancelled, release held", Imperfection(), 1.0, 0.0, 0.0,
+                     True, reach))
     if a.imperfection == "jitter_dominant":
         jd = Imperfection.jitter_dominant()
         change = {"bias_m": jd.bias_m, "jitter_m": jd.jitter_m, **change}
@@ -149,14 +182,15 @@ def main(argv=None) -> int:
     table = []
     for task in tasks:
         runs = {}  # rows with the same imperfection share one compiled program (``cancel`` is traced)
-        for name, imp, cancel, cancel_bias, noise in rows:
+        for name, imp, cancel, cancel_bias, noise, hold, reach in rows:
             if imp not in runs:
                 runs[imp] = make_run(ws, task, a.batch, imp, ExpertConfig(still_speed=a.still_speed))
             run = runs[imp]
             t0 = time.perf_counter()
             succ, lens = [], []
             for r in range(a.repeats):
-                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, cancel_bias, noise))
+                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, cancel_bias, noise, hold,
+                                                       reach))
                 succ.append(np.asarray(s)[np.asarray(f)])
                 lens.append(np.asarray(n))
             s, n = np.concatenate(succ), np.concatenate(lens)

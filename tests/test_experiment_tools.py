@@ -265,7 +265,11 @@ def test_loop_failures_explains_unstable_and_unreachable_recoveries(capsys):
 def test_residual_ceiling_checks_its_imperfection_arguments_before_building_anything(capsys):
     mod = _load("residual_ceiling")
     for argv, msg in ((["--bias-m", "0.01,0.02"], "1 or 8 values"), (["--jitter-m", "a"], "numbers expected"),
-                      (["--bias-m", "-0.01"], "1 or 8 values >= 0"), (["--rows", "base,nonsense"], "unknown row")):
+                      (["--bias-m", "-0.01"], "1 or 8 values >= 0"), (["--rows", "base,nonsense"], "unknown row"),
+                      # a comma and a space belong to a row's name: only the last one is unknown
+                      (["--rows", "base,offset cancelled, no early release,nonsense"], "unknown row(s) ['nonsense']"),
+                      (["--bounded", "0.1"], "rs:gs pairs"), (["--bounded", "0.1:1,0:20"], "rs must be in (0, 1]"),
+                      (["--bounded", "0.2:inf"], "gs finite")):
         try:
             mod.main(argv)
         except SystemExit as e:
