@@ -5,7 +5,8 @@
 # `experiments/study.py ablation` (full / no curriculum / no gate x SEEDS); else `findjax train`.
 # RESUME=1 continues the run in /tmp/$NAME (a warm machine keeps /tmp between back-to-back calls). LIMIT: the
 # command's own timeout (default BUDGET + 60 s; a cold machine's first chunk can compile past the budget, which
-# --time-budget cannot interrupt).
+# --time-budget cannot interrupt: STUDY=ablation SEEDS=3, 9 members, ended its first trained chunk 429 s after the
+# process started on a cold H200).
 set -u
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
 if [ -n "${SITE_TAR:-}" ]; then  # an xz tarball of the unpacked wheels (benchmarks/gpu.sh's SITE_TAR), once per machine
