@@ -11,14 +11,13 @@ the end of the episode (the policy's done or the task's time limit), three rows 
 - ``bias cancelled``: only the task's systematic part of the offset (``policy.base.task_bias``) is taken off, the
   episode's jitter stays: what a residual that knows the task but not the episode could do (a constant
   correction per task, the easiest thing for the learner to find);
-- ``offset cancelled, no early release``: also without the premature release (a residual would need the whole
-  gripper range to undo it; the default residual moves the gripper command by at most 0.05).
+- ``offset cancelled, no early release``: also without the premature release, however far the residual would
+  have to move the command for it (the ``--bounded`` rows keep it inside a residual's box);
 - with ``--bounded 0.1:1,0.1:20``: ``bounded rs:gs, offset cancelled, release held``, the oracle inside a
-  residual's box: its target is the plan without the premature release, minus the episode's offset, and what is
-  executed is the base's action moved towards it by at most ``rs * gs``-scaled reach on the gripper and ``rs`` on
-  every other dimension (``rl.config.residual_scales``, times ``delta_range``; the presets: ``rs`` 0.1, ``gs`` 1,
-  so 3.0-4.5 cm of position and 0.05 of the gripper command), clipped to the action box: the ceiling of a residual
-  with those bounds;
+  residual's box: its target is the plan without the premature release, minus the episode's offset; the executed
+  action is the base's moved towards it by at most ``residual_scales`` (``rs`` on every dimension, ``rs * gs`` on
+  the gripper) times ``delta_range``, then clipped to the action box. The presets' box (0.1:1) allows 3.0-4.5 cm
+  of position and 0.05 of the gripper command. The row is the ceiling of a residual with those bounds;
 - with ``--bias-scales 0.5,2``: ``base, bias x k``, the base policy with its systematic offset scaled by k (the
   oracle's bias term run backwards), for calibrating an imperfection without recompiling per value;
 - with ``--explore-scales 1,6``: ``base, collection noise x k``, the base policy with the noise the training loop
@@ -63,7 +62,7 @@ ROWS = (("base", Imperfection(), 0.0, 0.0), ("offset cancelled", Imperfection(),
 
 
 def make_run(ws: Workspace, task: int, n: int, imp: Imperfection, expert: ExpertConfig = ExpertConfig()):
-    """``run(key, cancel, cancel_bias, noise, hold=False, reach=None) -> (success [n], feasible [n], length [n])``;
+    """``run(key, cancel, cancel_bias, noise, hold=False, reach=UNBOUNDED) -> (success, feasible, length)``, each [n];
     ``cancel`` in [0, 1] scales the oracle's correction of the whole offset, ``cancel_bias`` of the task's bias
     alone, ``noise`` the collection noise's std in the actor's units (0: none); ``hold``: the oracle's target is the
     plan without the premature release; ``reach`` [8]: the residual's scale per dimension (``residual_scales``),
@@ -189,8 +188,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             succ, lens = [], []
             for r in range(a.repeats):
-                s, f, n = jax.device_get(run(jax.random.PRNGKey(100 + r), cancel, cancel_bias, noise, hold,
-                                                       reach))
+                out = run(jax.random.PRNGKey(100 + r), cancel, cancel_bias, noise, hold, reach)
+                s, f, n = jax.device_get(out)
                 succ.append(np.asarray(s)[np.asarray(f)])
                 lens.append(np.asarray(n))
             s, n = np.concatenate(succ), np.concatenate(lens)
